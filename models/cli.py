@@ -41,6 +41,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--minutes", type=float, help="wall-clock budget; the learning-rate schedule ends with it")
+    p.add_argument("--class-weight", type=float, default=0.0, help="weight of the mask-pooled class loss (0 = off)")
+    p.add_argument("--balance", type=float, default=0.0,
+                   help="class-balanced scene sampling exponent (0 = uniform, 0.5 = by inverse square-root frequency)")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, sampling and augmentation")
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), help="internal resolution (default 240 320)")
     p.set_defaults(func=cmd_train)
 
@@ -101,7 +105,8 @@ def cmd_train(args) -> int:
     cfg = FoodSegConfig(labels=tuple(labels))
     if args.input_size:
         cfg.input_h, cfg.input_w = args.input_size
-    tc = TrainConfig(iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, threads=args.threads, max_minutes=args.minutes,
+    tc = TrainConfig(iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, threads=args.threads,
+                     max_minutes=args.minutes, class_weight=args.class_weight, balance=args.balance, seed=args.seed,
                      sources=[str(s) for s in args.sim] + ([str(args.coco)] if args.coco else []))
     print(f"training on {len(samples)} samples, {cfg.num_classes} classes, {tc.iterations} iterations", file=sys.stderr)
     train(samples, cfg, tc, args.out, init=args.init)

@@ -11,6 +11,8 @@ The network follows CenterNet for detection and CondInst for masks:
     post-processing (also inside the graph, so the ONNX file is self-contained):
       3x3 max-pool peak extraction, TopK over classes x locations,
       per-peak dynamic mask head on [mask features, relative coordinates],
+      each detection's class re-read from the class heatmaps pooled over its own mask
+      (cfg.class_source = "mask"; "peak" keeps the peak's channel), its score the peak's,
       class-aware Matrix NMS (SOLOv2) on the score, masks resized to (H, W),
       boxes from the thresholded masks.
 
@@ -46,6 +48,9 @@ class FoodSegConfig:
     max_detections: int = 20  # N of the ONNX outputs
     mask_threshold: float = 0.5  # for the boxes computed from the masks
     nms_sigma: float = 2.0  # Matrix NMS gaussian kernel
+    # "mask": a detection's class is the heatmap channel with the most evidence over its mask;
+    # "peak": the channel of its peak (one cell decides; v1 and v2 were exported so).
+    class_source: str = "mask"
 
     @property
     def num_classes(self) -> int:
@@ -223,10 +228,29 @@ class FoodSegExport(nn.Module):
         rel = relative_coords(centers, mh, mw, mw / w4)
         logits = dynamic_mask_logits(params, mf.reshape(cfg.mask_channels, -1), rel, cfg).reshape(-1, 1, mh, mw)
         small = torch.sigmoid(logits)[:, 0]
+        if cfg.class_source == "mask":
+            cls = mask_pooled_class(heat, small)
         scores = matrix_nms(small > cfg.mask_threshold, cls, scores, cfg.nms_sigma)
         masks = torch.sigmoid(F.interpolate(logits, size=(in_h, in_w), mode="bilinear", align_corners=False))
         boxes = boxes_from_masks(masks[:, 0] > cfg.mask_threshold)
         return boxes, cls + 1, scores, masks
+
+
+def mask_pooled_class(heat: torch.Tensor, mask_prob: torch.Tensor) -> torch.Tensor:
+    """The class with the most heatmap evidence over each detection's own mask.
+
+    A peak is one cell, and on textures that two foods share (rice grains and egg white, soup
+    and tea) the wrong channel's peak can top the right one by a hair; the whole object votes
+    more reliably. Each class's heat is averaged over the mask, weighted by its probability.
+    heat : (C, h4, w4) float32 sigmoid class heatmaps (stride 4)
+    mask_prob : (K, h2, w2) float32 mask probabilities (stride 2, twice the heatmap's size)
+    Returns (K,) int64 class channels (class id - 1).
+    """
+    c = heat.shape[0]
+    # Bilinear at half size averages each 2x2 block (and, unlike adaptive pooling, exports to ONNX).
+    weights = F.interpolate(mask_prob.unsqueeze(1), size=heat.shape[-2:], mode="bilinear", align_corners=False).flatten(1)
+    evidence = weights @ heat.reshape(c, -1).transpose(0, 1)  # (K, C); the common mask weight cancels in argmax
+    return evidence.argmax(1)
 
 
 def matrix_nms(masks: torch.Tensor, cls: torch.Tensor, scores: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -5,6 +5,14 @@ Losses (per batch):
     mask    : for each instance, the dynamic mask heads generated at its centre cell and the
               neighbouring cells whose target heat is >= 0.6 are run on the mask features;
               binary cross-entropy + dice against the soft stride-2 mask target
+    class   : the rule the exported graph classifies by (models.net.mask_pooled_class), made
+              differentiable: each class's heat averaged over the instance's true mask, as
+              shares of all classes' heat there, and the cross-entropy of the true class's share.
+              The focal loss scores each channel on its own; this one makes them compete.
+
+Scenes can be drawn class-balanced (`balance` > 0): a scene's weight is the largest
+frequency**-balance of its classes, so scenes holding a rarer food (each bowl food is in about
+one scene in twelve, each plate food in one in five) come up more often.
 
 The checkpoint is self-describing: network config (with the class names), weights, the
 training settings, the data fingerprint, the loss history and the software versions.
@@ -20,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, WeightedRandomSampler
 
 from models.data import InstanceSample, TargetDataset, collate, crc
 from models.net import FoodSegConfig, FoodSegNet, dynamic_mask_logits, relative_coords
@@ -36,6 +44,8 @@ class TrainConfig:
     weight_decay: float = 1e-4
     warmup: int = 100
     mask_weight: float = 2.0
+    class_weight: float = 0.0  # weight of the mask-pooled class loss (0 = off, as v1 and v2 trained)
+    balance: float = 0.0  # class-balanced scene sampling exponent (0 = uniform, 1 = fully balanced)
     seed: int = 0
     threads: int = 2
     log_every: int = 50
@@ -84,6 +94,34 @@ def mask_loss(out: dict[str, torch.Tensor], batch: dict, cfg: FoodSegConfig) -> 
     return torch.stack(losses).mean()
 
 
+def class_loss(out: dict[str, torch.Tensor], batch: dict) -> torch.Tensor:
+    """Cross-entropy of each instance's true class among the class heats pooled over its mask."""
+    heat = torch.sigmoid(out["heatmap"])
+    c, h4, w4 = heat.shape[1:]
+    losses = []
+    for b, (classes, masks) in enumerate(zip(batch["classes"], batch["masks"])):
+        if len(classes) == 0:
+            continue
+        weights = F.interpolate(masks.unsqueeze(1), size=(h4, w4), mode="bilinear", align_corners=False).flatten(1)
+        evidence = (weights @ heat[b].reshape(c, -1).transpose(0, 1)).clamp(min=1e-6)  # (K, C)
+        share = evidence / evidence.sum(1, keepdim=True)
+        losses.append(-torch.log(share[torch.arange(len(classes)), classes]).mean())
+    if not losses:
+        return heat.sum() * 0.0
+    return torch.stack(losses).mean()
+
+
+def scene_weights(samples: list[InstanceSample], balance: float) -> np.ndarray:
+    """Sampling weight of each scene: the largest frequency**-balance of its classes (mean 1)."""
+    counts: dict[int, int] = {}
+    for s in samples:
+        for c in s.class_ids:
+            counts[int(c)] = counts.get(int(c), 0) + 1
+    total = sum(counts.values())
+    w = np.array([max(((counts[int(c)] / total) ** -balance for c in s.class_ids), default=1.0) for s in samples])
+    return w / w.mean()
+
+
 def train(samples: list[InstanceSample], cfg: FoodSegConfig, tc: TrainConfig, out_path: str | Path,
           init: str | Path | None = None, progress: bool = True) -> Path:
     """Train and write the checkpoint to out_path (also every 250 iterations)."""
@@ -97,8 +135,14 @@ def train(samples: list[InstanceSample], cfg: FoodSegConfig, tc: TrainConfig, ou
         net.load_state_dict(state)
         log.info("initialised from %s", init)
     data = TargetDataset(samples, cfg, augment=True, seed=tc.seed)
-    loader = DataLoader(data, batch_size=tc.batch_size, shuffle=True, collate_fn=collate, drop_last=True,
-                        generator=torch.Generator().manual_seed(tc.seed))
+    generator = torch.Generator().manual_seed(tc.seed)
+    if tc.balance > 0:
+        sampler = WeightedRandomSampler(torch.from_numpy(scene_weights(samples, tc.balance)), len(samples),
+                                        replacement=True, generator=generator)
+        loader = DataLoader(data, batch_size=tc.batch_size, sampler=sampler, collate_fn=collate, drop_last=True)
+    else:
+        loader = DataLoader(data, batch_size=tc.batch_size, shuffle=True, collate_fn=collate, drop_last=True,
+                            generator=generator)
     opt = torch.optim.AdamW(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
 
     def progress_at(i: int) -> float:
@@ -130,18 +174,21 @@ def train(samples: list[InstanceSample], cfg: FoodSegConfig, tc: TrainConfig, ou
             l_heat = focal_loss(out["heatmap"], batch["heatmap"])
             l_mask = mask_loss(out, batch, cfg)
             loss = l_heat + tc.mask_weight * l_mask
+            l_class = class_loss(out, batch) if tc.class_weight > 0 else torch.zeros(())
+            loss = loss + tc.class_weight * l_class
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
             opt.step()
-            now = np.array([loss.item(), l_heat.item(), l_mask.item()])
+            now = np.array([loss.item(), l_heat.item(), l_mask.item(), l_class.item()])
             running = now if running is None else 0.95 * running + 0.05 * now
             i += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{running[0]:.3f}", heat=f"{running[1]:.3f}", mask=f"{running[2]:.3f}")
+            bar.set_postfix(loss=f"{running[0]:.3f}", heat=f"{running[1]:.3f}", mask=f"{running[2]:.3f}",
+                            cls=f"{running[3]:.3f}")
             if i % tc.log_every == 0:
                 history.append({"iteration": i, "loss": float(running[0]), "heatmap": float(running[1]),
-                                "mask": float(running[2]), "seconds": round(time.time() - start, 1)})
+                                "mask": float(running[2]), "class": float(running[3]), "seconds": round(time.time() - start, 1)})
             if i % 250 == 0:
                 save_checkpoint(out_path, net, tc, samples, history, start, i)
     bar.close()

@@ -11,8 +11,8 @@ import torch
 
 from models.data import InstanceSample, TargetDataset, collate, coco_mask, read_coco, rle_decode
 from models.export import export_onnx, load_checkpoint
-from models.net import FoodSegConfig, FoodSegExport, FoodSegNet, boxes_from_masks, matrix_nms
-from models.train import TrainConfig, focal_loss, mask_loss, train
+from models.net import FoodSegConfig, FoodSegExport, FoodSegNet, boxes_from_masks, mask_pooled_class, matrix_nms
+from models.train import TrainConfig, class_loss, focal_loss, mask_loss, scene_weights, train
 from server.food_classes import LABELS
 
 SMALL = FoodSegConfig(input_h=96, input_w=128, max_detections=8)
@@ -49,6 +49,42 @@ def test_matrix_nms_decays_same_class_duplicates_only():
     assert out[0].item() == pytest.approx(0.9)
     assert out[1].item() == pytest.approx(0.8 * np.exp(-2.0), rel=1e-5)
     assert out[2].item() == pytest.approx(0.7)
+
+
+def test_mask_pooled_class_lets_the_whole_object_vote():
+    heat = torch.zeros(3, 8, 8)
+    heat[1, 2:6, 2:6] = 0.4  # class 1 covers the object's cells...
+    heat[0, 3, 3] = 0.6  # ...but class 0 has the single highest cell, where the peak would be read
+    heat[2, 6:, 6:] = 0.9  # class 2 is strong outside the object only
+    mask = torch.zeros(2, 16, 16)
+    mask[0, 4:12, 4:12] = 1.0  # stride-2 mask of the object (cells 2..5 at stride 4)
+    mask[1, 12:, 12:] = 1.0  # a second detection on class 2's corner
+    # Object 0: class 0 totals 0.6, class 1 totals 16 x 0.4 = 6.4.
+    assert mask_pooled_class(heat, mask).tolist() == [1, 2]
+
+
+def test_class_loss_is_zero_for_exclusive_heat_and_log_c_for_uniform():
+    masks = torch.zeros(1, 48, 64)
+    masks[0, 10:30, 10:30] = 1.0
+    batch = {"classes": [torch.tensor([4])], "masks": [masks]}
+    c = SMALL.num_classes
+    exclusive = torch.full((1, c, 24, 32), -30.0)
+    exclusive[0, 4] = 30.0
+    assert class_loss({"heatmap": exclusive}, batch).item() == pytest.approx(0.0, abs=1e-6)
+    uniform = torch.zeros(1, c, 24, 32)  # every class at p = 0.5: the true class has a 1/C share
+    assert class_loss({"heatmap": uniform}, batch).item() == pytest.approx(np.log(c), rel=1e-5)
+
+
+def test_scene_weights_favour_rare_classes():
+    empty = np.zeros((0, 4, 4), bool)
+    common = InstanceSample(np.zeros((4, 4, 3), np.uint8), empty, np.array([1, 13]))
+    rare = InstanceSample(np.zeros((4, 4, 3), np.uint8), empty, np.array([10]))
+    samples = [common, common, common, rare]  # class 1: 3 of 7 items, class 10: 1 of 7
+    w = scene_weights(samples, 1.0)
+    assert w.mean() == pytest.approx(1.0)
+    # Fully balanced: each weight is 1 / frequency of the scene's rarest class (7/3 and 7/1).
+    assert w[3] / w[0] == pytest.approx(3.0)
+    assert np.allclose(scene_weights(samples, 0.0), 1.0)
 
 
 def test_boxes_from_masks_exact():
@@ -152,10 +188,11 @@ def test_losses_are_finite_and_training_lowers_them(tmp_path):
     with torch.no_grad():
         out = net(batch["image"])
         before = focal_loss(out["heatmap"], batch["heatmap"]).item() + mask_loss(out, batch, SMALL).item()
-    ckpt = train(samples, SMALL, TrainConfig(iterations=40, batch_size=8, threads=1, log_every=10), tmp_path / "c.pt",
-                 progress=False)
+    tc = TrainConfig(iterations=40, batch_size=8, threads=1, log_every=10, class_weight=0.5, balance=0.5)
+    ckpt = train(samples, SMALL, tc, tmp_path / "c.pt", progress=False)
     net2, meta = load_checkpoint(ckpt)
     assert tuple(meta["config"]["labels"]) == LABELS and len(meta["history"]) == 4
+    assert meta["train"]["class_weight"] == 0.5 and np.isfinite(meta["history"][-1]["class"])
     assert meta["data"]["n_samples"] == 16
     with torch.no_grad():
         out = net2(batch["image"])
