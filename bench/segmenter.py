@@ -1,19 +1,21 @@
 """Segmenter latency at 640x480: the shipped FoodSeg ONNX vs a stock torchvision Mask R-CNN.
 
-    .venv/bin/python bench/segmenter.py [--stock /work/cache/maskrcnn_r50.onnx] [--runs 50]
+    .venv/bin/python bench/segmenter.py [--stock /work/cache/maskrcnn_r50.onnx] [--runs 50] [--stock-runs 0]
 
 Both run with onnxruntime (CPU) in the same process, one after the other, on the same image
 (a simulated capture when client_sim is available, else seeded noise). Timed are
 `session.run` alone (the network and its in-graph post-processing) and the full
 `OnnxSegmenter.segment` call (plus thresholds, grouping, references). The stock model comes
 from bench/export_maskrcnn.py (random weights: it returns up to 100 detections, whose count
-is printed, as its mask head cost grows with them).
+is printed, as its mask head cost grows with them); `--stock-runs 0` times the shipped model only.
 
-    .venv/bin/python bench/segmenter.py --accuracy 100
+    .venv/bin/python bench/segmenter.py --accuracy 100 [--plate-meals-only]
 
-renders that many fresh held-out captures (typical profile, all foods, seed 99: not a seed of
-the training or test caches) and prints the shipped model's mask IoU and class accuracy, and
-the end-to-end volume MAPE of measure_scene with the true masks vs with the segmenter's.
+renders that many fresh held-out captures (typical profile, seed 99: not a seed of the training
+or test caches; all foods, or plate meals only, which the geometry can measure without a bowl
+module) and prints the shipped model's mask IoU and class accuracy, and the end-to-end volume
+MAPE of measure_scene with the true masks vs with the segmenter's on the same items: the gap in
+points, split into what the masks and what the class labels cause, overall and per food.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.machine import cpu_name  # noqa: E402
 from server.pipeline.segment import OnnxSegmenter  # noqa: E402
+from server.pipeline.types import Segmentation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,61 +60,135 @@ def time_calls(fn, runs: int, warmup: int) -> np.ndarray:
     return out * 1e3
 
 
-def accuracy(model: Path, n: int, threads: int, score_threshold: float | None, seed: int = 99) -> None:
+def draw_capture(rng: np.random.Generator, plate_meals_only: bool):
+    """One fresh capture (typical profile, masks in the truth). plate_meals_only draws 1-3 plate
+    foods as `foodvol sim run --plate-meals-only` does (a meal that does not fit at serving
+    sizes loses its last food); otherwise the simulator's own random meal, bowls included."""
+    from client_sim.generate import make_capture
+    from client_sim.scene import PLATE_FOODS
+
+    while True:
+        meal = None
+        if plate_meals_only:
+            meal = [str(x) for x in rng.choice(PLATE_FOODS, size=int(rng.integers(1, 4)), replace=False)]
+        while True:
+            try:
+                return make_capture(rng, profile="typical", foods=meal)
+            except ValueError:  # the foods do not fit: drop one, or redraw a random meal
+                if meal is None or len(meal) == 1:
+                    break
+                meal = meal[:-1]
+
+
+def item_records(cap, seg: OnnxSegmenter) -> tuple[list[dict], Segmentation]:
+    """Mask IoU, class and end-to-end volume error of each true food item of one capture.
+
+    The volumes come from measure_scene three times on the same capture: with the true masks and
+    labels, with the segmenter's masks and labels, and with the segmenter's masks carrying the
+    labels of the true items they pair with, which splits the segmenter's extra error into the
+    part its masks cause and the part its class labels cause (through the shape priors).
+    Keys: label, pred (None = missed), iou, area_ratio (found / true mask pixels), err_true,
+    err_seg, err_seg_true_label (relative errors; NaN where the geometry could not measure).
+    Returns the records and the segmentation. Raises PipelineError when no support plane is found.
+    """
     from scipy.optimize import linear_sum_assignment
 
-    from client_sim.generate import make_capture
-    from models.evaluate import mask_iou_matrix, score_image, summarise
-    from server.errors import PipelineError
+    from models.evaluate import mask_iou_matrix
     from server.pipeline.volume import measure_scene
 
-    seg = OnnxSegmenter(model, score_threshold=score_threshold, intra_op_threads=threads)
+    inputs = cap.to_inputs()
+    items = cap.truth["items"]
+    gt = [cap.instance_mask == it["mask_index"] for it in items]
+    gt_labels = [it["label"] for it in items]
+    truth_ml = np.array([it["volume_ml"] for it in items])
+    refs = [cap.reference_mask == r["mask_index"] for r in cap.truth["references"]]
+    out = seg.segment(inputs.rgb, ())
+    masks = [d.mask for d in out.items]
+    iou = mask_iou_matrix(gt, masks)
+    paired = {g: p for g, p in zip(*linear_sum_assignment(-iou)) if iou[g, p] >= 0.5} if iou.size else {}
+    relabelled = [d.label for d in out.items]
+    for g, p in paired.items():
+        relabelled[p] = gt_labels[g]
+    seg_refs = [d.mask for d in out.references]
+    true_ml = np.array([v.volume_ml for v in measure_scene(inputs, gt, gt_labels, refs).items])
+    seg_ml = np.array([v.volume_ml for v in measure_scene(inputs, masks, [d.label for d in out.items], seg_refs).items])
+    relabelled_ml = np.array([v.volume_ml for v in measure_scene(inputs, masks, relabelled, seg_refs).items])
+    records = []
+    for g, label in enumerate(gt_labels):
+        p = paired.get(g)
+
+        def rel(ml: float) -> float:
+            return abs(ml - truth_ml[g]) / truth_ml[g]
+
+        records.append({
+            "label": label, "pred": out.items[p].label if p is not None else None,
+            "iou": float(iou[g, p]) if p is not None else 0.0,
+            "area_ratio": float(masks[p].sum() / gt[g].sum()) if p is not None else 0.0,
+            "err_true": rel(true_ml[g]),
+            "err_seg": rel(seg_ml[p]) if p is not None else float("nan"),
+            "err_seg_true_label": rel(relabelled_ml[p]) if p is not None else float("nan"),
+        })
+    return records, out
+
+
+def volume_gap(records: list[dict]) -> dict:
+    """MAPEs (%) over the items measured with the true masks AND found by the segmenter, so the
+    gap (segmenter minus true masks, in points) compares the same items; misses are counted apart."""
+    measurable = [r for r in records if np.isfinite(r["err_true"])]
+    both = [r for r in measurable if np.isfinite(r["err_seg"])]
+    mape = lambda key, rs: 100 * float(np.mean([r[key] for r in rs])) if rs else float("nan")  # noqa: E731
+    true, seg, relabel = mape("err_true", both), mape("err_seg", both), mape("err_seg_true_label", both)
+    return {"n": len(both), "n_missed": len(measurable) - len(both), "true": true, "seg": seg, "gap": seg - true,
+            "mask_part": relabel - true, "label_part": seg - relabel,
+            "seg_misses_100": 100 * float(np.mean([r["err_seg"] if np.isfinite(r["err_seg"]) else 1.0
+                                                   for r in measurable])) if measurable else float("nan")}
+
+
+def accuracy(model: Path, n: int, threads: int, score_threshold: float | None, seed: int = 99,
+             plate_meals_only: bool = False) -> None:
+    from models.evaluate import score_image, summarise
+    from server.errors import PipelineError
+    from server.settings import Settings
+
+    # The server's post-processing (server.app builds its segmenter from these settings).
+    defaults = Settings.model_fields
+    seg = OnnxSegmenter(model, score_threshold=score_threshold, mask_threshold=defaults["mask_threshold"].default,
+                        min_area_px=defaults["min_area_px"].default, intra_op_threads=threads)
     rng = np.random.default_rng(seed)
-    records, err_true, err_seg, err_seg_all, failed, t0 = [], [], [], [], 0, time.time()
-    done = 0
-    while done < n:
+    scored, records, failed, t0 = [], [], 0, time.time()
+    for _ in range(n):
+        cap = draw_capture(rng, plate_meals_only)
         try:
-            cap = make_capture(rng, profile="typical")
-        except ValueError:  # the simulator rejected a draw (foods that do not fit): redraw
-            continue
-        done += 1
-        inputs = cap.to_inputs()
-        items = cap.truth["items"]
-        gt = [cap.instance_mask == it["mask_index"] for it in items]
-        gt_labels = [it["label"] for it in items]
-        truth_ml = np.array([it["volume_ml"] for it in items])
-        refs = [cap.reference_mask == r["mask_index"] for r in cap.truth["references"]]
-        out = seg.segment(inputs.rgb, ())
-        records += score_image(gt, gt_labels, [d.mask for d in out.items], [d.label for d in out.items])
-        try:
-            true_vol = measure_scene(inputs, gt, gt_labels, refs)
-            seg_vol = measure_scene(inputs, [d.mask for d in out.items], [d.label for d in out.items],
-                                    [d.mask for d in out.references])
+            rows, out = item_records(cap, seg)
         except PipelineError:
             failed += 1
             continue
-        true_ml = np.array([v.volume_ml for v in true_vol.items])
-        measurable = np.isfinite(true_ml)  # items mostly outside the depth image are not measured (NaN)
-        err_true += list(np.abs(true_ml[measurable] - truth_ml[measurable]) / truth_ml[measurable])
-        iou = mask_iou_matrix(gt, [d.mask for d in out.items])
-        paired = dict(zip(*linear_sum_assignment(-iou))) if iou.size else {}
-        for g in np.flatnonzero(measurable):
-            p = paired.get(g)
-            if p is not None and iou[g, p] >= 0.5 and np.isfinite(seg_vol.items[p].volume_ml):
-                e = abs(seg_vol.items[p].volume_ml - truth_ml[g]) / truth_ml[g]
-                err_seg.append(e)
-                err_seg_all.append(e)
-            else:
-                err_seg_all.append(1.0)  # a missed (or unmeasurable) item: its whole volume is missing
-    m = summarise(records, n)
-    print(f"held-out accuracy: {n} fresh captures (typical profile, all foods, seed {seed}), {m['n_instances']} food items, "
-          f"score threshold {seg.score_threshold:g} ({seg.score_threshold_source}), {time.time() - t0:.0f} s")
+        records += rows
+        gt_masks = [cap.instance_mask == it["mask_index"] for it in cap.truth["items"]]
+        scored += score_image(gt_masks, [r["label"] for r in rows], [d.mask for d in out.items], [d.label for d in out.items])
+    m = summarise(scored, n - failed)
+    meals = "plate meals only (1-3 plate foods)" if plate_meals_only else "all foods (bowls included)"
+    print(f"held-out accuracy: {n} fresh captures (typical profile, {meals}, seed {seed}), {m['n_instances']} food items, "
+          f"score threshold {seg.score_threshold:g} ({seg.score_threshold_source}), mask threshold {seg.mask_threshold:g}, "
+          f"min area {seg.min_area_px} px, {time.time() - t0:.0f} s; {failed} captures without a support plane skipped")
     print(f"  mean mask IoU {m['mean_iou']:.3f}, class accuracy {m['class_accuracy']:.3f}, recall@0.5 {m['recall_50']:.3f}, "
           f"false positives/image {m['false_pos_per_image']:.2f}")
-    print("  per food IoU: " + ", ".join(f"{k} {c['mean_iou']:.2f} (n={c['n']})" for k, c in m["per_class"].items()))
-    print(f"  volume MAPE, true masks: {100 * np.mean(err_true):.1f} % (n={len(err_true)}); segmenter masks: "
-          f"{100 * np.mean(err_seg):.1f} % on found items (n={len(err_seg)}), {100 * np.mean(err_seg_all):.1f} % "
-          f"counting misses as 100 %; {failed} captures without a support plane skipped")
+    v = volume_gap(records)
+    print(f"  volume MAPE on the same {v['n']} items: true masks {v['true']:.1f} %, segmenter {v['seg']:.1f} %: "
+          f"gap {v['gap']:+.1f} points (masks {v['mask_part']:+.1f}, class labels {v['label_part']:+.1f}); "
+          f"{v['n_missed']} measurable items missed; segmenter counting misses as 100 %: {v['seg_misses_100']:.1f} %")
+    print(f"  {'food':<16} {'n':>3} {'IoU':>5} {'area':>5} {'acc':>5} {'MAPE true':>9} {'MAPE seg':>8} {'gap':>6} "
+          f"{'masks':>6} {'labels':>6}  confused with")
+    for label in sorted({r["label"] for r in records}):
+        rs = [r for r in records if r["label"] == label]
+        found = [r for r in rs if r["pred"] is not None]
+        g = volume_gap(rs)
+        acc = np.mean([r["pred"] == label for r in found]) if found else float("nan")
+        ratio = np.median([r["area_ratio"] for r in found]) if found else float("nan")
+        wrong = sorted({r["pred"] for r in found if r["pred"] != label})
+        print(f"  {label:<16} {len(rs):>3} {np.mean([r['iou'] for r in rs]):>5.2f} {ratio:>5.2f} {acc:>5.2f} "
+              f"{g['true']:>8.1f}% {g['seg']:>7.1f}% {g['gap']:>+6.1f} {g['mask_part']:>+6.1f} {g['label_part']:>+6.1f}  "
+              f"{', '.join(wrong)}")
 
 
 def main() -> int:
@@ -127,12 +204,16 @@ def main() -> int:
     parser.add_argument("--score-threshold", type=float, help="OnnxSegmenter score threshold (--accuracy); "
                         "default: the model's own (metadata), else 0.5")
     parser.add_argument("--seed", type=int, default=99, help="simulator seed of the fresh captures (--accuracy)")
+    parser.add_argument("--plate-meals-only", action="store_true",
+                        help="(--accuracy) meals of 1-3 plate foods, no bowl scenes (the geometry has no bowl module)")
     args = parser.parse_args()
     if args.accuracy:
-        accuracy(args.model, args.accuracy, args.threads, args.score_threshold, args.seed)
+        accuracy(args.model, args.accuracy, args.threads, args.score_threshold, args.seed, args.plate_meals_only)
         return 0
-    if not args.stock.is_file():
-        raise SystemExit(f"{args.stock} not found; make it with bench/export_maskrcnn.py (see its docstring)")
+    with_stock = args.stock_runs > 0
+    if with_stock and not args.stock.is_file():
+        raise SystemExit(f"{args.stock} not found; make it with bench/export_maskrcnn.py (see its docstring), "
+                         "or time the shipped model alone with --stock-runs 0")
 
     h, w = 480, 640
     rgb, source = test_image(h, w)
@@ -141,7 +222,8 @@ def main() -> int:
           f"(shared), {platform.python_implementation()} {platform.python_version()}, onnxruntime {ort.__version__}")
     print(f"settings: {w}x{h} {source}, intra-op threads {args.threads}, warm-up 3 runs\n")
     rows = {}
-    for name, path, runs in (("shipped", args.model, args.runs), ("stock", args.stock, args.stock_runs)):
+    models = [("shipped", args.model, args.runs)] + ([("stock", args.stock, args.stock_runs)] if with_stock else [])
+    for name, path, runs in models:
         seg = OnnxSegmenter(path, score_threshold=0.5, intra_op_threads=args.threads)
         n_out = len(seg._session.run(None, {seg._input_name: tensor})[2])
         raw = time_calls(lambda: seg._session.run(None, {seg._input_name: tensor}), runs, 3)
@@ -150,6 +232,9 @@ def main() -> int:
         print(f"{name:8s} {path.name} ({path.stat().st_size / 1e6:.1f} MB, {n_out} raw detections): "
               f"session.run p50 {np.percentile(raw, 50):7.1f} ms  p99 {np.percentile(raw, 99):7.1f} ms (n={runs}); "
               f"segment() p50 {np.percentile(full, 50):7.1f} ms (n={len(full)})")
+    if not with_stock:
+        print("\n(stock model not timed: --stock-runs 0; target: shipped p50 <= 100 ms)")
+        return 0
     ratio50 = np.percentile(rows["stock"][0], 50) / np.percentile(rows["shipped"][0], 50)
     ratio99 = np.percentile(rows["stock"][0], 99) / np.percentile(rows["shipped"][0], 99)
     print(f"\nstock / shipped: {ratio50:.1f}x at p50, {ratio99:.1f}x at p99 (targets: shipped p50 <= 100 ms, >= 15x)")
