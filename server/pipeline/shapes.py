@@ -261,8 +261,10 @@ class SticksInLayers:
     A stick of an upper layer rests on sticks of the layer below and bridges the gaps between
     them; the camera sees its top and counts the whole column under it. If every layer below
     covers a share phi of the area, a column whose top is at height h holds h / s - 1 lower
-    layers and (1 - phi)(h - s) of air. The air, (1 - phi) times the integral of max(h - s, 0)
-    over the footprint, is subtracted from the height integral.
+    layers and (1 - phi)(h - s) of air. Every column of the food's area A holds the bottom
+    stick at least, so the air is (1 - phi)(V - s A), with V the height integral and A the
+    food's area from the rgb footprint; it is subtracted from V. The form is linear in the
+    heights, so the sensor's smoothing, which keeps their integral, does not bias it.
 
     s is the class's stick section, not a measurement (on depth pixels of 3 mm a stick is
     three pixels wide and its measured height is smoothed): 9.5 mm, the 3/8-inch regular
@@ -290,7 +292,10 @@ class SticksInLayers:
         a_low = float((a * f)[low].sum())
         plate = float(footprint["plate_in_hull_m2"])
         phi = a_low / max(a_low + plate, 1e-12)
-        above = float((np.maximum(h - s_m, 0.0) * a).sum())
+        # Heights above the bottom stick: the envelope less one section over the food's area.
+        # Clipping each smoothed height instead, max(h - s, 0), misses the tops that the
+        # sensor's smoothing spreads below s.
+        above = max(float((h * a).sum()) - s_m * float((a * f).sum()), 0.0)
         v = height_integral_m3 - (1.0 - phi) * above
         if not np.isfinite(v) or v <= 0:
             return None

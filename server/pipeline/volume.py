@@ -351,14 +351,21 @@ def measure_scene(inputs: CaptureInputs, item_masks: list[np.ndarray], labels: l
             ref["plate_outline"] = check.source
 
     resid = gplane.height(points)
-    support_ok = support & np.isfinite(resid) & (np.abs(resid) < thr)
+    # The plate's own pixels: within three robust sds of the plane. The correlated part of
+    # phone depth error is larger than the pixel-to-pixel (white) part that sets `thr`, so
+    # `thr` alone would cut off the plate where that error field is high, and the reference
+    # surface interpolated from what is left would be pulled towards the plane.
+    fin = support & np.isfinite(resid)
+    spread = 1.4826 * float(np.median(np.abs(resid[fin] - np.median(resid[fin])))) if fin.any() else 0.0
+    thr_plate = max(thr, 3.0 * spread)
+    support_ok = fin & (np.abs(resid) < thr_plate)
     support_resid = np.where(support_ok, resid, 0.0)
 
     items: list[ItemVolume] = []
     item_valid = []
     rel_var = []
     for k in range(K):
-        items.append(_measure_item(k, labels[k], inputs, cond, rays, points, points_s, fractions, labels_px, weights, support, gplane, thr, (support_resid, support_ok), scale, scale_sd, item_masks[k], di, rgb_i, rng))
+        items.append(_measure_item(k, labels[k], inputs, cond, rays, points, points_s, fractions, labels_px, weights, support, gplane, thr, (support_resid, support_ok, thr_plate), scale, scale_sd, item_masks[k], di, rgb_i, rng))
         own = weights[k] > 0
         item_valid.append((cond.valid[own].mean() if own.any() else 0.0, own.sum()))
         if items[-1].volume_ml > 0:
@@ -468,7 +475,7 @@ def _outline_rays(mask: np.ndarray, rgb: Intrinsics, max_points: int = 200) -> n
 
 
 def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, labels_px, weights, support, gplane, thr, support_noise, scale, scale_sd, mask, di, rgb_i, rng) -> ItemVolume:
-    support_resid, support_ok = support_noise
+    support_resid, support_ok, thr_plate = support_noise
     warns: list[str] = []
     own = weights[k]
     if not (own > 0).any():
@@ -506,7 +513,7 @@ def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, lab
     # from the plate pixels around it (plane inliers only, so a nearby rim does not count).
     # It follows the plate where the plane does not (a sagging plate, the sensor's
     # spatially correlated error) and is exactly the plane where the plate is flat.
-    plate_ok = support & cond.valid & (np.abs(np.nan_to_num(z, nan=np.inf)) < thr)
+    plate_ok = support & cond.valid & (np.abs(np.nan_to_num(z, nan=np.inf)) < thr_plate)
     ref_h = fill_heights(np.where(plate_ok, z, 0.0), plate_ok, np.zeros_like(labels_px), where=near)
     ref_h = np.where(np.isfinite(ref_h), ref_h, 0.0)
     height = z_f - ref_h
