@@ -29,10 +29,11 @@ Method (every step in SI units, camera frame x right, y down, z forward):
    visible top hides an undercut or air: a whole egg (a spheroid fitted to the surface and
    the rgb outline), chickpeas (a packing of spheres), broccoli (crowns on stems), fries
    (sticks in crossing layers).
-6. volume_ml_sd combines, in quadrature: the depth noise at the item's scale (the spread of
-   the mean plate residual over windows of the footprint's size, measured on the capture's
-   own support, so white and correlated error alike are in it), for the item and for its
-   reference; the edge-position uncertainty of the boundary strip; the method's own error
+6. volume_ml_sd combines, in quadrature: the depth noise at the item's scale (measured on the
+   capture's own plate: the footprint is laid on bare plate, its heights there are hidden
+   and filled from around as the item's reference is, and the fill's RMS error is the
+   noise term, so white and correlated error and the interpolation's own error are in it);
+   the edge-position uncertainty of the boundary strip; the method's own error
    on noiseless depth (3 %); the shape prior's; and the depth scale's (1 % unless the
    plate rim measured it).
 7. The plate's rim, whenever the plate's diameter is given, checks the depth scale: its
@@ -85,12 +86,13 @@ WALLED_CLASSES = frozenset({"brownie", "french_fries", "cucumber"})
 # seen at angle t from the vertical, the gap under the line of sight is (1/2) R^2 sin^3 t /
 # cos t and the food in it tends to 2/3 of that as t -> 0 (0.63 at 30 degrees).
 ROUNDED_GAP_FILL = 2.0 / 3.0
-# The item's heights and its reference surface both carry the sensor's error, but the
-# reference is interpolated from right beside the item, so at the item's scale the two errors
-# are largely the same field and their difference has about the field's window sd (factor 1;
-# sqrt(2) would hold for independent errors). Checked on simulator captures: the errors over
-# volume_ml_sd have an RMS of 0.9-1.0 and 70-80 % lie within one sd.
-NOISE_SD_FACTOR = 1.0
+# The reference surface's error at an item's scale is measured on the capture's own plate:
+# the item's footprint is laid on PROBES places of bare plate, the plate heights there are
+# hidden and filled from around as the item's reference is, and the fill's mean error over
+# the footprint is the noise term of volume_ml_sd (white and correlated sensor error alike,
+# whatever its correlation length, and the interpolation's own error with it).
+PROBES = 12
+MIN_PROBES = 4
 # The method's own error on noiseless depth (edge strips of 3 mm pixels, the share of an
 # occluded gap that is food, the reference surface under the item): the spread of the
 # analytic tests and of simulator captures measured with exact depth is about 3 %.
@@ -356,8 +358,7 @@ def measure_scene(inputs: CaptureInputs, item_masks: list[np.ndarray], labels: l
     # `thr` alone would cut off the plate where that error field is high, and the reference
     # surface interpolated from what is left would be pulled towards the plane.
     fin = support & np.isfinite(resid)
-    spread = 1.4826 * float(np.median(np.abs(resid[fin] - np.median(resid[fin])))) if fin.any() else 0.0
-    thr_plate = max(thr, 3.0 * spread)
+    thr_plate = max(thr, 3.0 * _clipped_sd(resid[fin], thr))
     support_ok = fin & (np.abs(resid) < thr_plate)
     support_resid = np.where(support_ok, resid, 0.0)
 
@@ -418,6 +419,25 @@ def _fill_holes(z: np.ndarray, valid: np.ndarray, labels_px: np.ndarray, food_fr
     return np.where(valid, z, out)
 
 
+def _clipped_sd(resid_m: np.ndarray, start_m: float, rounds: int = 6) -> float:
+    """Robust sd (metres) of the plate's residuals about its plane, by 3-sigma clipping.
+
+    resid_m : (n,) residuals of the support pixels, which hold the table and the plate's rim
+    as well as its floor; start_m : the first band. Each round takes the MAD-based sd of the
+    residuals inside the band and widens (or narrows) the band to three of them, so the
+    estimate converges on the floor's spread however far the table lies from it.
+    """
+    r = np.asarray(resid_m, dtype=np.float64)
+    band, sd = start_m, 0.0
+    for _ in range(rounds):
+        inside = r[np.abs(r) < band]
+        if len(inside) < 50:
+            break
+        sd = 1.4826 * float(np.median(np.abs(inside - np.median(inside))))
+        band = max(3.0 * sd, start_m)
+    return sd
+
+
 def _window_noise(resid: np.ndarray, ok: np.ndarray, side_px: int) -> float:
     """sd (metres) of the mean of `resid` over side x side windows that are >= 80 % `ok`."""
     if side_px < 1 or ok.sum() < side_px * side_px:
@@ -430,6 +450,56 @@ def _window_noise(resid: np.ndarray, ok: np.ndarray, side_px: int) -> float:
         return float("nan")
     means = tot[good] / cnt[good]
     return float(np.sqrt(np.mean(means**2)))
+
+
+def _reference_noise(own: np.ndarray, resid: np.ndarray, ok: np.ndarray, reach_px: float, rng: np.random.Generator) -> float:
+    """RMS error (metres) of the item's mean reference height, measured on bare plate.
+
+    own : (h, w) the item's ownership weights; resid : (h, w) plate heights above the plane
+    (metres), trusted where ok : (h, w) bool; reach_px : how far from the footprint the
+    reference is interpolated from (as in _measure_item). NaN with fewer than MIN_PROBES
+    places where the footprint and its gap fit on the plate.
+    """
+    foot = own > 0
+    ys, xs = np.nonzero(foot)
+    if len(ys) == 0:
+        return float("nan")
+    y0, x0 = ys.min(), xs.min()
+    fh, fw = ys.max() - y0 + 1, xs.max() - x0 + 1
+    pad = SUPPORT_GAP_PX
+    kern = np.zeros((fh + 2 * pad, fw + 2 * pad), np.float32)
+    kern[ys - y0 + pad, xs - x0 + pad] = 1.0
+    kern = cv2.dilate(kern, np.ones((2 * pad + 1, 2 * pad + 1), np.uint8))
+    # Anchors where the footprint and its gap lie wholly on trusted plate.
+    fits = cv2.filter2D(ok.astype(np.float32), -1, kern, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT) >= kern.sum() - 0.5
+    ay, ax = np.nonzero(fits)
+    if len(ay) < MIN_PROBES:
+        return float("nan")
+    pick = rng.choice(len(ay), size=min(PROBES, len(ay)), replace=False)
+    h, w = ok.shape
+    m = int(np.ceil(reach_px)) + 1
+    errs = []
+    for j in pick:
+        # The footprint moved so that its box corner (less the gap) sits at the anchor.
+        py, px = ys - y0 + pad + ay[j], xs - x0 + pad + ax[j]
+        wy0, wy1 = max(py.min() - m, 0), min(py.max() + m + 1, h)
+        wx0, wx1 = max(px.min() - m, 0), min(px.max() + m + 1, w)
+        probe = np.zeros((wy1 - wy0, wx1 - wx0), bool)
+        probe[py - wy0, px - wx0] = True
+        weights = np.zeros(probe.shape)
+        weights[py - wy0, px - wx0] = own[ys, xs]
+        hidden = ndimage.binary_dilation(probe, iterations=SUPPORT_GAP_PX)
+        okw = ok[wy0:wy1, wx0:wx1]
+        known = okw & ~hidden
+        near = ndimage.distance_transform_edt(~probe) <= reach_px
+        r = resid[wy0:wy1, wx0:wx1]
+        fill = fill_heights(np.where(known, r, 0.0), known, np.zeros(probe.shape, int), where=near & ~known)
+        if not np.isfinite(fill[probe]).all():
+            continue
+        errs.append(float(np.sum(weights * (r - fill)) / np.sum(weights)))
+    if len(errs) < MIN_PROBES:
+        return float("nan")
+    return float(np.sqrt(np.mean(np.square(errs))))
 
 
 def _hull_areas(mask: np.ndarray, frac: np.ndarray, area_px: np.ndarray, di: Intrinsics, rgb: Intrinsics) -> dict:
@@ -532,10 +602,14 @@ def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, lab
     # plate residual over windows of the item's footprint size. This holds white and
     # spatially correlated sensor error alike, whatever the correlation length.
     n_own = int((own > 0).sum())
-    sigma_fp = _window_noise(support_resid, support_ok, max(int(round(np.sqrt(n_own))), 1))
+    sigma_fp = _reference_noise(own, support_resid, support_ok, ring_px + 4, rng)
+    if not np.isfinite(sigma_fp):
+        # Too little bare plate to lay the footprint on: the spread of the plate's mean
+        # over windows of the footprint's size (an upper bound: no reference subtracted).
+        sigma_fp = _window_noise(support_resid, support_ok, max(int(round(np.sqrt(n_own))), 1))
     if not np.isfinite(sigma_fp):
         sigma_fp = max(cond.noise_sigma_m, 0.001) / np.sqrt(max(n_own, 1))
-    sd_noise = NOISE_SD_FACTOR * fp_m2 * sigma_fp
+    sd_noise = fp_m2 * sigma_fp
     edge_v = vol_px[boundary & (own > 0)]
     sd_edge = float(np.sqrt(np.sum(edge_v**2) / 12.0))
     log.debug("sd parts (mL): noise %.2f edge %.2f; sigma_fp %.3f mm over %d px", sd_noise * 1e6, sd_edge * 1e6, sigma_fp * 1e3, n_own)
