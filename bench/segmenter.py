@@ -145,14 +145,16 @@ def volume_gap(records: list[dict]) -> dict:
 
 
 def accuracy(model: Path, n: int, threads: int, score_threshold: float | None, seed: int = 99,
-             plate_meals_only: bool = False) -> None:
+             plate_meals_only: bool = False, mask_threshold: float | None = None) -> None:
     from models.evaluate import score_image, summarise
     from server.errors import PipelineError
     from server.settings import Settings
 
     # The server's post-processing (server.app builds its segmenter from these settings).
     defaults = Settings.model_fields
-    seg = OnnxSegmenter(model, score_threshold=score_threshold, mask_threshold=defaults["mask_threshold"].default,
+    if mask_threshold is None:
+        mask_threshold = defaults["mask_threshold"].default
+    seg = OnnxSegmenter(model, score_threshold=score_threshold, mask_threshold=mask_threshold,
                         min_area_px=defaults["min_area_px"].default, intra_op_threads=threads)
     rng = np.random.default_rng(seed)
     scored, records, failed, t0 = [], [], 0, time.time()
@@ -204,11 +206,14 @@ def main() -> int:
     parser.add_argument("--score-threshold", type=float, help="OnnxSegmenter score threshold (--accuracy); "
                         "default: the model's own (metadata), else 0.5")
     parser.add_argument("--seed", type=int, default=99, help="simulator seed of the fresh captures (--accuracy)")
+    parser.add_argument("--mask-threshold", type=float, help="OnnxSegmenter mask threshold (--accuracy); "
+                        "default: the server's (FOODVOL_MASK_THRESHOLD's default)")
     parser.add_argument("--plate-meals-only", action="store_true",
                         help="(--accuracy) meals of 1-3 plate foods, no bowl scenes (the geometry has no bowl module)")
     args = parser.parse_args()
     if args.accuracy:
-        accuracy(args.model, args.accuracy, args.threads, args.score_threshold, args.seed, args.plate_meals_only)
+        accuracy(args.model, args.accuracy, args.threads, args.score_threshold, args.seed, args.plate_meals_only,
+                 args.mask_threshold)
         return 0
     with_stock = args.stock_runs > 0
     if with_stock and not args.stock.is_file():
