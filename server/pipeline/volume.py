@@ -24,7 +24,8 @@ Method (every step in SI units, camera frame x right, y down, z forward):
    empty, and what remains (one footprint at a mean height) is the unbiased value for a
    random edge position within the pixel. For rounded foods the gap behind the occluding
    contour is mostly food (for a circular edge profile two thirds of the gap under the line
-   of sight, at any tilt), so 2/3 of the excess is kept.
+   of sight, at any tilt), so 2/3 of the excess is kept. For walled classes the edge band is
+   as wide as the sensor's smoothing reaches (RING_PX), which spreads a wall's gap.
 5. Shape priors (shapes.py) replace or correct the height integral for classes whose
    visible top hides an undercut or air: a whole egg (a spheroid fitted to the surface and
    the rgb outline), chickpeas (a packing of spheres), broccoli (crowns on stems), fries
@@ -594,6 +595,10 @@ def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, lab
     boundary = (fractions[k] > 1e-3) & (fractions[k] < 1 - 1e-3)
     boundary |= (item_px ^ ndimage.binary_erosion(item_px)) | (item_px ^ ndimage.binary_dilation(item_px))
     gap_fill = 0.0 if label in WALLED_CLASSES else ROUNDED_GAP_FILL
+    if label in WALLED_CLASSES:
+        # The sensor's smoothing spreads an occluding wall's gap over the pixels within its
+        # reach of the outline (RING_PX), and behind a wall any such excess is empty.
+        boundary |= (item_px ^ ndimage.binary_erosion(item_px, iterations=RING_PX)) | (item_px ^ ndimage.binary_dilation(item_px, iterations=RING_PX))
     vol_px, area_px = pixel_volumes(height, rays, plane, boundary, z_pos_m=z_f, gap_fill=gap_fill)
     v_m3 = float((own * vol_px).sum())
     fp_m2 = float((np.clip(fractions[k], 0, 1) * area_px).sum())
