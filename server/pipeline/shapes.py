@@ -175,7 +175,9 @@ class FloretsOnStems:
     hs and the crown height Hc are fitted to the crown's interior depth points (r < 0.7 Rc,
     where the sensor's smoothing across the crown's edge has not reached) by linear least
     squares, Hc held to a dome between a third of and once its radius (a flat cap to a
-    hemisphere: the geometric range of a dome, not of any sample of florets). The hidden
+    hemisphere: the geometric range of a dome, not of any sample of florets); the crown's
+    centre is refitted to its own points first, since at a tilt the footprint traced at one
+    height sits off the dome's axis. The hidden
     column, pi Rc^2 hs per floret, is subtracted from the height integral.
 
     The stem inside that column cannot be seen and no published floret proportions are at
@@ -207,6 +209,7 @@ class FloretsOnStems:
             florets = self._florets(mask_rays, plane, origin, e1, e2, h_rim)
             fits = []
             for cx, cy, rc in florets:
+                cx, cy = self._recentre(px, py, hz, cx, cy, rc)
                 r = np.hypot(px - cx, py - cy) / rc
                 sel = r < 0.7
                 if sel.sum() < 6:
@@ -227,6 +230,27 @@ class FloretsOnStems:
         if not np.isfinite(v) or v <= 0:
             return None
         return ShapeEstimate(volume_m3=float(v), relative_sd=self.relative_sd, method=self.method, params=tuple(x for f in fits for x in f))
+
+    def _recentre(self, px, py, hz, cx, cy, rc):
+        """The crown's centre refitted to its own surface points: at a tilt the outline traced
+        at one height places it off the dome's axis (its near side is seen lower down)."""
+        near = np.hypot(px - cx, py - cy) < 0.9 * rc
+        if near.sum() < 8:
+            return cx, cy
+        x, y, z = px[near], py[near], hz[near]
+        lo, hi = self.crown_height_bounds
+
+        def resid(p):
+            r2 = ((x - p[0]) ** 2 + (y - p[1]) ** 2) / rc**2
+            return p[2] + p[3] * np.sqrt(np.clip(1.0 - r2, 0.0, None)) - z
+
+        p0 = np.array([cx, cy, max(float(z.min()), 0.0), 0.5 * (lo + hi) * rc])
+        bounds = ([cx - 0.3 * rc, cy - 0.3 * rc, 0.0, lo * rc], [cx + 0.3 * rc, cy + 0.3 * rc, float(z.max()) + 1e-4, hi * rc])
+        try:
+            sol = least_squares(resid, np.clip(p0, bounds[0], bounds[1]), bounds=bounds, loss="soft_l1", f_scale=0.002)
+        except ValueError:
+            return cx, cy
+        return (float(sol.x[0]), float(sol.x[1])) if sol.success else (cx, cy)
 
     def _florets(self, mask_rays, plane, origin, e1, e2, h_rim):
         """(cx, cy, Rc) in plane metres of each crown in the footprint at height h_rim."""
