@@ -185,11 +185,13 @@ class FloretsOnStems:
     stem's volume, (stem radius / Rc)^2 of the column (about 5-15 % of a floret for stems a
     quarter to a third of the crown's radius).
 
-    relative_sd: the crown-height fit on 3 mm depth pixels and the uncounted stem: 15 %.
+    relative_sd: the crown-height fit on 3 mm depth pixels and the uncounted stem. Measured on
+    exact-depth simulator captures (`bench.volume_accuracy --profiles ideal`, 18 items): RMS
+    10.8 %, of which 2 % is the height integral's own (volume.METHOD_RELATIVE_SD): 11 %.
     """
 
     method = "florets_prior"
-    relative_sd = 0.15
+    relative_sd = 0.11
     crown_height_bounds = (1.0 / 3.0, 1.0)  # Hc / Rc: a flat cap to a hemisphere
     grid_m = 0.001
 
