@@ -204,6 +204,7 @@ class FloretsOnStems:
         q = np.asarray(points_m, dtype=np.float64) - origin
         px, py = q @ e1, q @ e2
         hz = np.asarray(heights_m, dtype=np.float64)
+        cam_xy = np.array([-origin @ e1, -origin @ e2])  # the camera's foot on the plane
         h_rim = 0.5 * float(np.percentile(hz, 90))
         lo, hi = self.crown_height_bounds
         fits = []
@@ -211,7 +212,7 @@ class FloretsOnStems:
             florets = self._florets(mask_rays, plane, origin, e1, e2, h_rim)
             fits = []
             for cx, cy, rc in florets:
-                cx, cy = self._recentre(px, py, hz, cx, cy, rc)
+                cx, cy = self._recentre(px, py, hz, cx, cy, rc, cam_xy)
                 r = np.hypot(px - cx, py - cy) / rc
                 sel = r < 0.7
                 if sel.sum() < 6:
@@ -233,9 +234,15 @@ class FloretsOnStems:
             return None
         return ShapeEstimate(volume_m3=float(v), relative_sd=self.relative_sd, method=self.method, params=tuple(x for f in fits for x in f))
 
-    def _recentre(self, px, py, hz, cx, cy, rc):
-        """The crown's centre refitted to its own surface points: at a tilt the outline traced
-        at one height places it off the dome's axis (its near side is seen lower down)."""
+    def _recentre(self, px, py, hz, cx, cy, rc, cam_xy):
+        """The crown's centre refitted to its own surface points. At a tilt the footprint
+        traced at one height sits off the dome's axis along the line of sight (its near side
+        is seen lower down), so the centre moves along that horizontal direction only, by at
+        most 0.3 Rc, and keeps its place when the crown is under the camera."""
+        u = np.array([cx, cy]) - cam_xy
+        if np.hypot(*u) < 1e-6:
+            return cx, cy
+        u = u / np.hypot(*u)
         near = np.hypot(px - cx, py - cy) < 0.9 * rc
         if near.sum() < 8:
             return cx, cy
@@ -243,16 +250,18 @@ class FloretsOnStems:
         lo, hi = self.crown_height_bounds
 
         def resid(p):
-            r2 = ((x - p[0]) ** 2 + (y - p[1]) ** 2) / rc**2
-            return p[2] + p[3] * np.sqrt(np.clip(1.0 - r2, 0.0, None)) - z
+            r2 = ((x - cx - p[0] * u[0]) ** 2 + (y - cy - p[0] * u[1]) ** 2) / rc**2
+            return p[1] + p[2] * np.sqrt(np.clip(1.0 - r2, 0.0, None)) - z
 
-        p0 = np.array([cx, cy, max(float(z.min()), 0.0), 0.5 * (lo + hi) * rc])
-        bounds = ([cx - 0.3 * rc, cy - 0.3 * rc, 0.0, lo * rc], [cx + 0.3 * rc, cy + 0.3 * rc, float(z.max()) + 1e-4, hi * rc])
+        bounds = ([-0.3 * rc, 0.0, lo * rc], [0.3 * rc, float(z.max()) + 1e-4, hi * rc])
+        p0 = np.clip([0.0, max(float(z.min()), 0.0), 0.5 * (lo + hi) * rc], bounds[0], bounds[1])
         try:
-            sol = least_squares(resid, np.clip(p0, bounds[0], bounds[1]), bounds=bounds, loss="soft_l1", f_scale=0.002)
+            sol = least_squares(resid, p0, bounds=bounds, loss="soft_l1", f_scale=0.002)
         except ValueError:
             return cx, cy
-        return (float(sol.x[0]), float(sol.x[1])) if sol.success else (cx, cy)
+        if not sol.success:
+            return cx, cy
+        return float(cx + sol.x[0] * u[0]), float(cy + sol.x[0] * u[1])
 
     def _florets(self, mask_rays, plane, origin, e1, e2, h_rim):
         """(cx, cy, Rc) in plane metres of each crown in the footprint at height h_rim."""
