@@ -267,3 +267,89 @@ def test_an_item_mostly_outside_the_depth_image_is_not_measured():
     # Fully inside, the same cap is measured (the threshold is not met by every item).
     inside, masks_in = render([CAP], Pose(distance_m=0.4, target=(0.0, -0.05)))
     assert measure_scene(inside, masks_in[:1], ["rice"]).items[0].volume_ml == pytest.approx(CAP.volume_m3 * 1e6, rel=0.03)
+
+
+@pytest.mark.parametrize("tilt", [0.0, 25.0])
+def test_florets_prior_finds_the_crowns_axis_at_a_tilt(tilt):
+    # Three florets seen straight down and at 25 degrees: at a tilt the footprint traced at one
+    # height sits off each dome's axis, and the crown is refitted along the line of sight.
+    solids = []
+    for cx, cy in ((-0.022, -0.012), (0.022, -0.012), (0.0, 0.025)):
+        solids += [Cylinder(r_m=0.006, h_m=0.012, centre_xy=(cx, cy)), Dome(r_m=0.018, h_m=0.0135, base_z=0.012, centre_xy=(cx, cy))]
+    inputs, masks = render(solids, Pose(tilt_deg=tilt, distance_m=0.38), depth_ss=4)
+    prior = measure_scene(inputs, [np.any(masks, axis=0)], ["broccoli"]).items[0]
+    food = sum(s.volume_m3 for s in solids if isinstance(s, Dome)) * 1e6
+    # The crowns (the stems are the prior's stated shortfall) within the 3 mm pixels'
+    # sampling of 18 mm domes, at either tilt: 8 %.
+    assert prior.method == "florets_prior"
+    assert prior.volume_ml == pytest.approx(food, rel=0.08)
+
+
+def test_layered_sticks_air_is_not_biased_by_sensor_smoothing():
+    # The air term is linear in the heights, so a smoothing that keeps their integral (the
+    # sensor's) leaves the estimate where it was.
+    from scipy import ndimage
+
+    from server.pipeline.shapes import SticksInLayers
+
+    s = SticksInLayers.section_m
+    h = np.zeros((40, 40))
+    h[8:32, 10:14] = h[8:32, 18:22] = h[8:32, 26:30] = s  # three sticks on the plate
+    h[18:22, 8:32] = 2 * s  # one across them, bridging the gaps
+    frac = (h > 0).astype(float)
+    area = np.full(h.shape, 1e-5)  # 3.2 mm pixels
+
+    def estimate(heights):
+        own = ndimage.binary_dilation(frac > 0, iterations=2)
+        fp = {"height_m": heights[own], "area_m2": area[own], "frac": frac[own], "plate_in_hull_m2": float(area[(frac == 0) & (ndimage.binary_fill_holes(ndimage.binary_closing(frac > 0, iterations=3)))].sum())}
+        return SticksInLayers().estimate(None, None, float((heights[own] * area[own]).sum()), footprint=fp).volume_m3
+
+    sharp = estimate(h)
+    smooth = estimate(ndimage.gaussian_filter(h, 0.8, mode="constant"))
+    # Seen 0.14 % (the visible-layer share phi moves a little); clipping each smoothed height
+    # at s instead, max(h - s, 0), moves it 1.9 %.
+    assert smooth == pytest.approx(sharp, rel=0.005)
+
+
+def test_correlated_depth_error_is_cancelled_by_the_plate_and_covered_by_the_sd():
+    # Phone depth error is spatially correlated: a smooth field of 1.5 mm sd over ~8 depth
+    # pixels plus 0.6 mm white noise. The reference interpolated from the plate around the
+    # item removes part of it; the sd, measured by laying the footprint on bare plate, covers
+    # what is left.
+    from scipy import ndimage
+
+    rng = np.random.default_rng(11)
+    inputs, masks = render([CAP], Pose(tilt_deg=10.0, distance_m=0.4))
+    plate, _ = render([], Pose(tilt_deg=10.0, distance_m=0.4))
+    on_item = inputs.depth_m < plate.depth_m - 1e-4  # the cap's depth pixels
+    truth = CAP.volume_m3 * 1e6
+    z_err, rel, uncancelled = [], [], []
+    for _ in range(16):
+        field = ndimage.gaussian_filter(rng.standard_normal(inputs.depth_m.shape), 6.0, mode="reflect")
+        field *= 0.0015 / field.std()
+        z = inputs.depth_m + (field + rng.normal(0.0, 0.0006, field.shape)).astype(np.float32)
+        it = measure_scene(dataclasses.replace(inputs, depth_m=z), masks, ["rice"]).items[0]
+        z_err.append((it.volume_ml - truth) / it.volume_ml_sd)
+        rel.append(it.volume_ml / truth - 1.0)
+        # Without a reference from the plate, the field's mean over the cap would be the error.
+        uncancelled.append(field[on_item].mean() * 1e3 * it.footprint_cm2 * 0.1 / truth)  # mm x cm^2 x 0.1 = mL
+    z_err, rel, uncancelled = np.array(z_err), np.array(rel), np.array(uncancelled)
+    # The plate's reference removes a good part of the error (its curvature under the cap,
+    # 2-3 correlation lengths wide, cannot be seen from the plate around it): seen 3.9 % RMS
+    # against 6.6 % uncancelled.
+    assert np.sqrt(np.mean(rel**2)) < 0.75 * np.sqrt(np.mean(uncancelled**2))
+    # Standardised errors: none beyond 3 sd, and their RMS below 1 but not far below (seen
+    # 0.62: the sd also carries the 2 % method and 3 % scale terms, which this test lacks).
+    assert np.all(np.abs(z_err) < 3.0)
+    assert 0.3 < np.sqrt(np.mean(z_err**2)) < 1.2
+
+
+def test_clipped_sd_ignores_the_table_beside_the_plate():
+    from server.pipeline.volume import _clipped_sd
+
+    rng = np.random.default_rng(3)
+    floor = rng.normal(0.0, 0.0018, 7000)  # the plate floor: correlated + white error, 1.8 mm
+    table = rng.normal(-0.018, 0.0018, 3000)  # the table, 18 mm below
+    # Starting from a band of 2.4 mm (three white-noise sds), the clipping widens to the
+    # floor's own spread and never reaches the table.
+    assert _clipped_sd(np.concatenate([floor, table]), 0.0024) == pytest.approx(0.0018, rel=0.1)
