@@ -11,8 +11,8 @@ The network follows CenterNet for detection and CondInst for masks:
     post-processing (also inside the graph, so the ONNX file is self-contained):
       3x3 max-pool peak extraction, TopK over classes x locations,
       per-peak dynamic mask head on [mask features, relative coordinates],
-      each detection's class re-read from the class heatmaps pooled over its own mask
-      (cfg.class_source = "mask"; "peak" keeps the peak's channel), its score the peak's,
+      each detection's class the channel of its peak (cfg.class_source = "peak") or the
+      channel with the most heat pooled over its own mask ("mask"), its score the peak's,
       class-aware Matrix NMS (SOLOv2) on the score, masks resized to (H, W),
       boxes from the thresholded masks.
 
@@ -48,9 +48,10 @@ class FoodSegConfig:
     max_detections: int = 20  # N of the ONNX outputs
     mask_threshold: float = 0.5  # for the boxes computed from the masks
     nms_sigma: float = 2.0  # Matrix NMS gaussian kernel
-    # "mask": a detection's class is the heatmap channel with the most evidence over its mask;
-    # "peak": the channel of its peak (one cell decides; v1 and v2 were exported so).
-    class_source: str = "mask"
+    # "peak": a detection's class is the channel of its peak (one cell decides);
+    # "mask": the channel with the most heat over its mask. v3 was trained with the mask-pooled
+    # class loss and on validation classifies better by its peak (MODEL_CARD.md), so "peak".
+    class_source: str = "peak"
 
     @property
     def num_classes(self) -> int:
