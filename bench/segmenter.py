@@ -145,7 +145,8 @@ def volume_gap(records: list[dict]) -> dict:
 
 
 def accuracy(model: Path, n: int, threads: int, score_threshold: float | None, seed: int = 99,
-             plate_meals_only: bool = False, mask_threshold: float | None = None) -> None:
+             plate_meals_only: bool = False, mask_threshold: float | None = None,
+             refine_iterations: int | None = None) -> None:
     from models.evaluate import score_image, summarise
     from server.errors import PipelineError
     from server.settings import Settings
@@ -154,8 +155,9 @@ def accuracy(model: Path, n: int, threads: int, score_threshold: float | None, s
     defaults = Settings.model_fields
     if mask_threshold is None:
         mask_threshold = defaults["mask_threshold"].default
+    refine = {} if refine_iterations is None else {"refine_iterations": refine_iterations}
     seg = OnnxSegmenter(model, score_threshold=score_threshold, mask_threshold=mask_threshold,
-                        min_area_px=defaults["min_area_px"].default, intra_op_threads=threads)
+                        min_area_px=defaults["min_area_px"].default, intra_op_threads=threads, **refine)
     rng = np.random.default_rng(seed)
     scored, records, failed, t0 = [], [], 0, time.time()
     for _ in range(n):
@@ -172,7 +174,7 @@ def accuracy(model: Path, n: int, threads: int, score_threshold: float | None, s
     meals = "plate meals only (1-3 plate foods)" if plate_meals_only else "all foods (bowls included)"
     print(f"held-out accuracy: {n} fresh captures (typical profile, {meals}, seed {seed}), {m['n_instances']} food items, "
           f"score threshold {seg.score_threshold:g} ({seg.score_threshold_source}), mask threshold {seg.mask_threshold:g}, "
-          f"min area {seg.min_area_px} px, {time.time() - t0:.0f} s; {failed} captures without a support plane skipped")
+          f"min area {seg.min_area_px} px, edge refinement {seg.refine_iterations} GrabCut iterations, {time.time() - t0:.0f} s; {failed} captures without a support plane skipped")
     print(f"  mean mask IoU {m['mean_iou']:.3f}, class accuracy {m['class_accuracy']:.3f}, recall@0.5 {m['recall_50']:.3f}, "
           f"false positives/image {m['false_pos_per_image']:.2f}")
     v = volume_gap(records)
@@ -208,12 +210,14 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=99, help="simulator seed of the fresh captures (--accuracy)")
     parser.add_argument("--mask-threshold", type=float, help="OnnxSegmenter mask threshold (--accuracy); "
                         "default: the server's (FOODVOL_MASK_THRESHOLD's default)")
+    parser.add_argument("--refine-iterations", type=int, help="(--accuracy) OnnxSegmenter edge refinement "
+                        "(GrabCut iterations, 0 = off); default: OnnxSegmenter's")
     parser.add_argument("--plate-meals-only", action="store_true",
                         help="(--accuracy) meals of 1-3 plate foods, no bowl scenes (the geometry has no bowl module)")
     args = parser.parse_args()
     if args.accuracy:
         accuracy(args.model, args.accuracy, args.threads, args.score_threshold, args.seed, args.plate_meals_only,
-                 args.mask_threshold)
+                 args.mask_threshold, args.refine_iterations)
         return 0
     with_stock = args.stock_runs > 0
     if with_stock and not args.stock.is_file():

@@ -123,7 +123,7 @@ def choose_score_threshold(segmenter, samples: list[InstanceSample], labels: tup
             records = []
             for s, raw in zip(samples, raws):
                 names = [labels[c] for c in s.class_ids]
-                seg = segmenter._postprocess(raw, s.rgb.shape[:2])
+                seg = segmenter._postprocess(raw, s.rgb)
                 food = [n not in REFERENCE_CLASSES for n in names]
                 records += score_image([m for m, f in zip(s.masks, food) if f], [n for n, f in zip(names, food) if f],
                                        [d.mask for d in seg.items], [d.label for d in seg.items])

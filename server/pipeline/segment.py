@@ -22,7 +22,12 @@ Post-processing (pure numpy/OpenCV):
        alternative classes of that object;
     3. hints: when the best class is not among the client's hint labels but an alternative
        is, the alternative wins (e.g. oatmeal vs mashed potatoes, soup vs tea);
-    4. plate and bowl detections become `references`, the rest `items`.
+    4. plate and bowl detections become `references`, the rest `items`;
+    5. edge refinement (refine_iterations > 0): each food item's mask is re-cut by OpenCV's
+       GrabCut on a crop around it, seeded from the model's probabilities (>= 0.95 food,
+       >= 0.5 probably food, >= 0.1 probably not, below that not), so its edges follow the
+       image's colours instead of the model's 4-pixel mask cells. A cut that keeps less than
+       half or more than 1.5 times the model's area is taken as a failure and not used.
 The session is created once; `segment` keeps no state, so threads may share one instance.
 """
 from __future__ import annotations
@@ -55,6 +60,7 @@ class _Candidate:
     box: tuple[float, float, float, float]
     mask: np.ndarray  # (H, W) bool
     area: int
+    prob: np.ndarray  # (H, W) float32 mask probabilities, for the edge refinement
 
 
 class OnnxSegmenter:
@@ -70,6 +76,7 @@ class OnnxSegmenter:
     labels : class names, index = class id; overrides the file's metadata and labels.json
     reference_classes : class names reported as references rather than food items
     intra_op_threads : onnxruntime intra-op threads (None = onnxruntime's default)
+    refine_iterations : GrabCut iterations of the edge refinement of food masks (0 = off)
     """
 
     def __init__(
@@ -84,6 +91,7 @@ class OnnxSegmenter:
         labels: Sequence[str] | None = None,
         reference_classes: Collection[str] = REFERENCE_CLASSES,
         intra_op_threads: int | None = None,
+        refine_iterations: int = 1,
     ) -> None:
         import onnxruntime as ort
 
@@ -94,6 +102,9 @@ class OnnxSegmenter:
                 raise ValueError(f"{name} must be in 0..1, got {value}")
         if min_area_px < 0:
             raise ValueError(f"min_area_px must be >= 0, got {min_area_px}")
+        if refine_iterations < 0:
+            raise ValueError(f"refine_iterations must be >= 0, got {refine_iterations}")
+        self.refine_iterations = int(refine_iterations)
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelError(f"segmenter model {self.path} not found; set FOODVOL_MODEL_PATH to an ONNX file "
@@ -182,14 +193,13 @@ class OnnxSegmenter:
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise InvalidInput(f"segmenter input must be an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
-        h, w = rgb.shape[:2]
-        return self._postprocess(self._run(rgb), (h, w), hints)
+        return self._postprocess(self._run(rgb), rgb, hints)
 
-    def _postprocess(self, raw: tuple[np.ndarray, ...], size: tuple[int, int], hints: tuple[ItemHint, ...] = ()) -> Segmentation:
-        """Steps 1-4 of the module docstring on the raw outputs of `_run` (rgb size (H, W))."""
-        candidates = self._candidates(*raw, size)
+    def _postprocess(self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()) -> Segmentation:
+        """Steps 1-5 of the module docstring on the raw outputs of `_run` for `rgb` (H, W, 3) uint8."""
+        candidates = self._candidates(*raw, rgb.shape[:2])
         hint_labels = {hint.label for hint in hints if hint.label}
-        chosen = [self._resolve(group, hint_labels) for group in self._group(candidates)]
+        chosen = [self._resolve(group, hint_labels, rgb) for group in self._group(candidates)]
         items = tuple(d for d in chosen if d.label not in self.reference_classes)
         refs = tuple(d for d in chosen if d.label in self.reference_classes)
         return Segmentation(items=items, references=refs, model_version=self.model_version)
@@ -237,7 +247,7 @@ class OnnxSegmenter:
                 continue
             x0, y0, x1, y1 = (float(v) for v in boxes[i])
             box = (min(max(x0, 0.0), w), min(max(y0, 0.0), h), min(max(x1, 0.0), w), min(max(y1, 0.0), h))
-            out.append(_Candidate(name, float(scores[i]), box, mask, area))
+            out.append(_Candidate(name, float(scores[i]), box, mask, area, prob))
         return out
 
     def _group(self, candidates: list[_Candidate]) -> list[list[_Candidate]]:
@@ -255,7 +265,7 @@ class OnnxSegmenter:
                     groups.append([cand])
         return groups
 
-    def _resolve(self, group: list[_Candidate], hint_labels: set[str]) -> Detection:
+    def _resolve(self, group: list[_Candidate], hint_labels: set[str], rgb: np.ndarray) -> Detection:
         lead = group[0]
         best = lead
         if hint_labels and lead.label not in hint_labels:
@@ -265,4 +275,43 @@ class OnnxSegmenter:
             if hinted:
                 best = hinted[0]
                 log.debug("hint changed %s (%.2f) to %s (%.2f)", lead.label, lead.score, best.label, best.score)
-        return Detection(label=best.label, score=best.score, box=lead.box, mask=lead.mask)
+        mask, box = lead.mask, lead.box
+        if self.refine_iterations and best.label not in self.reference_classes:
+            refined = refine_edges(rgb, lead.prob, self.refine_iterations)
+            if refined is not None and 0.5 * lead.area <= refined.sum() <= 1.5 * lead.area:
+                mask, box = refined, mask_box(refined)
+        return Detection(label=best.label, score=best.score, box=box, mask=mask)
+
+
+def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: int = 12) -> np.ndarray | None:
+    """Re-cut one object's mask along the image's colours with GrabCut, on a crop around it.
+
+    rgb : (H, W, 3) uint8 RGB; prob : (H, W) float32 mask probabilities of the object
+    margin_px : crop margin beyond the pixels of probability >= 0.1 (background colour samples)
+    Returns the (H, W) bool mask, or None when the probabilities give no sure object or no sure
+    background to learn the two colour models from.
+    """
+    h, w = prob.shape
+    ys, xs = np.nonzero(prob >= 0.1)
+    if len(ys) == 0:
+        return None
+    y0, y1 = max(0, ys.min() - margin_px), min(h, ys.max() + margin_px + 1)
+    x0, x1 = max(0, xs.min() - margin_px), min(w, xs.max() + margin_px + 1)
+    p = prob[y0:y1, x0:x1]
+    seeds = np.full(p.shape, cv2.GC_BGD, np.uint8)
+    seeds[p >= 0.1] = cv2.GC_PR_BGD
+    seeds[p >= 0.5] = cv2.GC_PR_FGD
+    seeds[p >= 0.95] = cv2.GC_FGD
+    if not (seeds == cv2.GC_FGD).any() or not (seeds == cv2.GC_BGD).any():
+        return None
+    crop = np.ascontiguousarray(rgb[y0:y1, x0:x1, ::-1])  # GrabCut's colour models do not care, but it expects BGR
+    cv2.grabCut(crop, seeds, None, np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
+    out = np.zeros((h, w), bool)
+    out[y0:y1, x0:x1] = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
+    return out
+
+
+def mask_box(mask: np.ndarray) -> tuple[float, float, float, float]:
+    """(H, W) bool -> x0 y0 x1 y1 in pixels (exclusive ends), the mask's bounding box."""
+    ys, xs = np.nonzero(mask)
+    return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)

@@ -192,7 +192,8 @@ def test_empty_output_positional_names_and_fixed_size(tmp_path):
     assert [d.label for d in OnnxSegmenter(odd).segment(rgb_image()).items] == ["egg"]
     # A fixed-size model at half resolution: masks and boxes come back at rgb resolution.
     fixed = constant_model(tmp_path / "f.onnx", [(cls("egg"), 0.9, disc(40, 30, 10, 60, 80))], fixed_hw=(60, 80))
-    det = OnnxSegmenter(fixed, min_area_px=0).segment(rgb_image()).items[0]
+    # (Edge refinement off: on a noise image it would re-cut the resized mask's edges.)
+    det = OnnxSegmenter(fixed, min_area_px=0, refine_iterations=0).segment(rgb_image()).items[0]
     assert det.mask.shape == (H, W)
     # Area scales by 4; bilinear resizing moves the edge by under a pixel (tolerance 8 %).
     assert det.mask.sum() == pytest.approx(4 * disc(40, 30, 10, 60, 80).sum(), rel=0.08)
@@ -269,3 +270,57 @@ def test_choose_score_threshold_on_known_outputs(tmp_path):
     assert seg.score_threshold == 0.5  # the sweep leaves the segmenter as it was
     with pytest.raises(ValueError, match="validation samples"):
         choose_score_threshold(seg, [], LABELS)
+
+
+# ---------------------------------------------------------------------------- edge refinement
+
+def test_edge_refinement_snaps_a_blocky_mask_to_the_object():
+    import cv2
+
+    from server.pipeline.segment import refine_edges
+
+    food = disc(80, 60, 22) > 0.5
+    rgb = np.full((H, W, 3), (235, 235, 230), np.uint8)  # a white plate
+    rgb[food] = (200, 120, 40)  # an orange food
+    rgb = np.clip(rgb + np.random.default_rng(1).normal(0, 4, rgb.shape), 0, 255).astype(np.uint8)
+    # The model's view: 4-pixel cells, shifted by 3 pixels, upsampled bilinearly (blocky, soft edges).
+    cells = cv2.resize(np.roll(food, 3, axis=1).astype(np.float32), (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+    prob = cv2.resize(cells, (W, H), interpolation=cv2.INTER_LINEAR)
+
+    def iou(a, b):
+        return (a & b).sum() / (a | b).sum()
+
+    before = iou(prob >= 0.5, food)
+    after = iou(refine_edges(rgb, prob, 1), food)
+    # Two colours 100+ levels apart with 4-level noise: the cut follows the colour edge, to
+    # within the pixels the sure-food / sure-background seeds pin down (the 3-pixel shift puts
+    # some plate in the sure-food core, so not exactly 1).
+    assert before < 0.9 and after >= 0.95
+    assert refine_edges(rgb, np.full((H, W), 0.6, np.float32), 1) is None  # no sure food, no sure background
+
+
+def test_segment_refines_food_but_not_references_and_can_be_turned_off(tmp_path):
+    import cv2
+
+    food = disc(60, 60, 18) > 0.5
+    plate = (disc(80, 60, 55) > 0.5) & ~food
+    rgb = np.full((H, W, 3), 90, np.uint8)  # a dark table
+    rgb[plate] = (235, 235, 230)
+    rgb[food] = (60, 150, 60)
+
+    def blur(m):
+        """The model's view: 3 pixels too wide, with soft edges."""
+        wide = cv2.dilate(m.astype(np.uint8), np.ones((7, 7), np.uint8))
+        return cv2.GaussianBlur(wide.astype(np.float32), (0, 0), 2)
+
+    path = constant_model(tmp_path / "r.onnx", [(cls("broccoli"), 0.9, blur(food)), (cls("plate"), 0.8, blur(plate))])
+    on = OnnxSegmenter(path, score_threshold=0.5, min_area_px=0).segment(rgb)
+    off = OnnxSegmenter(path, score_threshold=0.5, min_area_px=0, refine_iterations=0).segment(rgb)
+    assert np.array_equal(off.items[0].mask, blur(food) >= 0.5)
+    assert ((on.items[0].mask & food).sum() / (on.items[0].mask | food).sum()
+            > (off.items[0].mask & food).sum() / (off.items[0].mask | food).sum())
+    assert np.array_equal(on.references[0].mask, off.references[0].mask)  # plates and bowls are left alone
+    ys, xs = np.nonzero(on.items[0].mask)
+    assert on.items[0].box == (xs.min(), ys.min(), xs.max() + 1.0, ys.max() + 1.0)  # the box follows the new mask
+    with pytest.raises(ValueError, match="refine_iterations"):
+        OnnxSegmenter(path, refine_iterations=-1)
