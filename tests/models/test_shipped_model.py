@@ -44,11 +44,12 @@ def test_shipped_file_is_small_and_self_describing(segmenter):
 def test_shipped_model_on_fixed_scenes(segmenter, scenes):
     metrics = evaluate(segmenter, scenes, LABELS)["food"]
     assert metrics["n_instances"] >= 10
-    # Held-out (200 fresh scenes, seed 5): mean IoU 0.92, class accuracy 0.97, 0.01 false positives
-    # per image (MODEL_CARD.md). These 10 scenes hold 14 instances; the shipped file (v3) measures
-    # IoU 0.93 and 14 of 14 pairs right, v2 0.91 and 13 of 14, v1 0.84 and 10 of 13. One missed
-    # item moves the mean IoU by ~0.07 and one confusion the accuracy by ~0.07, so the bounds allow
-    # one of either (and two false positives in all), and fail v1, a broken, swapped or untrained file.
-    assert metrics["mean_iou"] >= 0.85
+    # Held-out (200 fresh scenes, seed 5), as served (edge refinement on): mean IoU 0.95, class
+    # accuracy 0.97, 0.01 false positives per image (MODEL_CARD.md). These 10 scenes hold 14
+    # instances; the shipped file (v3) measures IoU 0.95 and 14 of 14 pairs right, v2 0.94 and 13
+    # of 14 (both refined), v1 10 of 13. One missed item moves the mean IoU by ~0.07 and one
+    # confusion the accuracy by ~0.07, so the bounds allow one of either (and two false positives
+    # in all), and fail v1, a broken, swapped or untrained file.
+    assert metrics["mean_iou"] >= 0.88
     assert metrics["class_accuracy"] >= 0.92
     assert metrics["false_pos_per_image"] <= 0.2
