@@ -153,7 +153,8 @@ def _load_segmenter(settings: Settings):
     from server.pipeline.segment import OnnxSegmenter
 
     segmenter = OnnxSegmenter(settings.model_path, score_threshold=settings.score_threshold,
-                              mask_threshold=settings.mask_threshold, min_area_px=settings.min_area_px)
+                              mask_threshold=settings.mask_threshold, min_area_px=settings.min_area_px,
+                              refine_iterations=settings.refine_iterations)
     return segmenter, None
 
 

@@ -36,6 +36,9 @@ class Settings(BaseSettings):
     score_threshold: float | None = Field(default=None, ge=0.0, le=1.0)
     mask_threshold: float = Field(default=0.5, ge=0.0, le=1.0)
     min_area_px: int = Field(default=200, ge=0)
+    # GrabCut iterations that re-cut each food mask's edges on the rgb image (0 = off: masks as
+    # the model gives them; the refinement relies on food and plate differing in colour).
+    refine_iterations: int = Field(default=1, ge=0, le=10)
 
     # Embedded default: process each capture before answering (201). False = leave it queued
     # for a worker (202).

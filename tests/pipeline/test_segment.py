@@ -324,3 +324,15 @@ def test_segment_refines_food_but_not_references_and_can_be_turned_off(tmp_path)
     assert on.items[0].box == (xs.min(), ys.min(), xs.max() + 1.0, ys.max() + 1.0)  # the box follows the new mask
     with pytest.raises(ValueError, match="refine_iterations"):
         OnnxSegmenter(path, refine_iterations=-1)
+
+
+def test_settings_refine_iterations_reach_the_servers_segmenter(monkeypatch):
+    from server.app import _load_segmenter
+    from server.settings import Settings
+
+    monkeypatch.setenv("FOODVOL_REFINE_ITERATIONS", "0")
+    segmenter, why = _load_segmenter(Settings())
+    assert why is None and segmenter.refine_iterations == 0
+    monkeypatch.setenv("FOODVOL_REFINE_ITERATIONS", "-1")
+    with pytest.raises(ValueError, match="greater than or equal to 0"):
+        Settings()
