@@ -100,11 +100,19 @@ async def create_capture(request: Request, session: SessionDep, blobs: BlobsDep,
         await run_in_threadpool(processor.process, outcome.capture_pk)
     session.expire_all()
     capture = session.get(Capture, outcome.capture_pk)
+    headers = {"Location": f"/v1/captures/{capture.id}"}
+    if outcome.replayed and capture.first_response_json is not None:
+        headers["Idempotent-Replayed"] = "true"
+        return JSONResponse(capture.first_response_json, status_code=capture.first_response_status, headers=headers)
     status = 201 if capture.status in ("done", "failed") else 202
-    headers = {"Idempotent-Replayed": "true"} if outcome.replayed else {}
-    headers["Location"] = f"/v1/captures/{capture.id}"
-    return JSONResponse(CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json"), status_code=status,
-                        headers=headers)
+    body = CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json")
+    if outcome.replayed:
+        # The first request is still being answered: its state so far is the best answer.
+        headers["Idempotent-Replayed"] = "true"
+    else:
+        capture.first_response_json, capture.first_response_status = body, status
+        await run_in_threadpool(session.commit)
+    return JSONResponse(body, status_code=status, headers=headers)
 
 
 @router.get("/{id}", response_model=CaptureOut, responses=errors(401, 403, 404))

@@ -75,6 +75,10 @@ class Capture(Base):
         ForeignKey("results.id", use_alter=True, name="fk_captures_current_result")
     )
     updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+    # The body and status of the answer to the first POST: a retry with the same key gets
+    # exactly it again (API.md), even after a reprocess has made a newer result current.
+    first_response_json: Mapped[dict | None] = mapped_column(JSON)
+    first_response_status: Mapped[int | None] = mapped_column(Integer)
 
     blobs: Mapped[list[CaptureBlob]] = relationship(
         back_populates="capture", cascade="all, delete-orphan", lazy="selectin"

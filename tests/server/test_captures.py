@@ -86,6 +86,20 @@ def test_retry_after_lost_response_returns_the_stored_capture(api, ids, device):
     assert n_captures(api, ids["device"]) == 1
 
 
+def test_retry_after_a_reprocess_returns_the_first_response_byte_for_byte(api, ids, device):
+    cap = capture_for(ids, seed=11)
+    first = post(api, cap, device)
+    cid = first.json()["id"]
+    admin = api.token("admin")
+    assert api.client.post(f"/v1/captures/{cid}/reprocess", headers=admin).json()["result"]["result_version"] == 2
+    again = post(api, cap, device)  # the phone never saw the first answer and retries
+    assert again.status_code == first.status_code == 201
+    assert again.content == first.content  # API.md: "returns the first response again"
+    assert again.json()["result"]["result_version"] == 1
+    assert again.headers.get("Idempotent-Replayed") == "true"
+    assert api.client.get(f"/v1/captures/{cid}", headers=device).json()["result"]["result_version"] == 2
+
+
 def test_same_key_different_body_is_a_conflict(api, ids, device):
     cap = capture_for(ids, seed=2)
     assert post(api, cap, device).status_code == 201
