@@ -3,8 +3,9 @@ measure_scene as phone depth.
 
 The pair is rectified (epipolar lines are image rows) and shares the left camera's
 intrinsics; a point at depth Z appears d = f * B / Z pixels further left in the right image,
-so Z = f * B / d. OpenCV's semi-global block matcher (StereoSGBM) gives d with 1/16-pixel
-resolution; a left-right consistency check (the right-to-left disparity must agree within
+so Z = f * B / d. OpenCV's semi-global block matcher (StereoSGBM) gives d, whose own
+sub-pixel step locks to whole pixels on a dot pattern, so refine_subpixel refits the
+fraction from the images' normalised cross-correlation; a left-right consistency check (the right-to-left disparity must agree within
 one pixel) and the matcher's uniqueness test remove occluded and ambiguous pixels, which
 become holes (0) that the volume stage fills from their neighbours.
 
@@ -61,7 +62,65 @@ def depth_from_stereo(pair: StereoPair, *, min_depth_m: float = 0.25, max_depth_
     )
     disp = matcher.compute(left, right).astype(np.float64) / 16.0  # fixed point, 4 fractional bits
     valid = disp > max(d_min, 0) + 0.5
+    disp = refine_subpixel(left, right, disp, valid)
     with np.errstate(divide="ignore"):
         z = np.where(valid, fb / np.where(valid, disp, 1.0), 0.0)
     z = np.where((z >= min_depth_m) & (z <= max_depth_m), z, 0.0)
     return z.astype(np.float32), K
+
+
+# Half-size of the correlation window of the sub-pixel refinement (7x7 pixels).
+REFINE_HALF_PX = 3
+# More distinct whole-pixel disparities than this in one capture: not refined (the cost
+# grows with their number; a table-top rig spans a handful).
+MAX_REFINE_LEVELS = 96
+
+
+def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Sub-pixel disparities from the images themselves, around the matcher's whole pixel.
+
+    left, right : (h, w) uint8 rectified pair; disp : (h, w) float64 disparities (px), trusted
+    where valid : (h, w) bool. On a projected dot pattern the semi-global matcher's own
+    sub-pixel step locks almost every disparity to a whole pixel, and one pixel of disparity
+    is centimetres of depth at a table-top rig's range; so at each pixel the zero-mean
+    normalised cross-correlation over a 7x7 window is taken at the nearest whole disparity
+    and its two neighbours, and the peak of the parabola through the three is the disparity.
+    Pixels whose correlation has no peak there keep the matcher's value.
+    """
+    d0 = np.rint(np.where(valid, disp, 0.0)).astype(np.int64)
+    levels = np.unique(d0[valid])
+    if len(levels) == 0 or len(levels) > MAX_REFINE_LEVELS:
+        return disp
+    L = left.astype(np.float32)
+    R = right.astype(np.float32)
+    k = (2 * REFINE_HALF_PX + 1,) * 2
+    box = lambda a: cv2.boxFilter(a, -1, k, borderType=cv2.BORDER_REPLICATE)  # noqa: E731
+    mL = box(L)
+    vL = box(L * L) - mL * mL
+    h, w = L.shape
+
+    def zncc(d: int) -> np.ndarray:
+        Rs = np.empty_like(R)  # right image moved d pixels right: Rs[x] = R[x - d]
+        if d > 0:
+            Rs[:, d:] = R[:, : w - d]
+            Rs[:, :d] = R[:, :1]
+        else:
+            Rs[:] = R
+        mR = box(Rs)
+        cov = box(L * Rs) - mL * mR
+        vR = box(Rs * Rs) - mR * mR
+        return cov / np.sqrt(np.maximum(vL * vR, 1e-6))
+
+    cache: dict[int, np.ndarray] = {}
+    c = np.zeros((3, h, w), np.float32)
+    for lv in levels:
+        at = valid & (d0 == lv)
+        for j, dd in enumerate((lv - 1, lv, lv + 1)):
+            if dd not in cache:
+                cache[dd] = zncc(int(max(dd, 0)))
+            c[j][at] = cache[dd][at]
+    curv = c[0] - 2.0 * c[1] + c[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = 0.5 * (c[0] - c[2]) / curv
+    peak = valid & (curv < 0) & (np.abs(offset) <= 0.5)
+    return np.where(peak, d0 + offset, disp)

@@ -84,3 +84,25 @@ def test_mismatched_pair_is_a_clear_error():
         depth_from_stereo(StereoPair(left=a, right=a[:, :300], intrinsics=K, baseline_m=BASELINE))
     with pytest.raises(InvalidInput, match="intrinsics"):
         depth_from_stereo(StereoPair(left=a[:200], right=a[:200], intrinsics=K, baseline_m=BASELINE))
+
+
+def test_subpixel_refinement_recovers_a_fractional_disparity():
+    # A fronto-parallel plane at a disparity of 12.4 px: the right image is the left one
+    # moved 12.4 px by area-weighted (linear) resampling of a smooth dot texture, as a camera
+    # integrates light over its pixels.
+    import cv2
+
+    from server.pipeline.stereo import refine_subpixel
+
+    rng = np.random.default_rng(5)
+    dots = cv2.GaussianBlur((rng.uniform(size=(240, 360)) < 0.1).astype(np.float32), (0, 0), 1.0)
+    left = np.clip(dots / dots.max() * 255, 0, 255).astype(np.uint8)[:, 20:340]
+    shift = np.float64([[1, 0, -12.4], [0, 1, 0]])  # right[x] = left-scene[x + 12.4]
+    right = cv2.warpAffine(np.clip(dots / dots.max() * 255, 0, 255).astype(np.uint8), shift, (360, 240), flags=cv2.INTER_LINEAR)[:, 20:340]
+    valid = np.zeros(left.shape, bool)
+    valid[20:-20, 40:-40] = True
+    whole = np.where(valid, 12.0, 0.0)  # what a matcher locked to whole pixels returns
+    refined = refine_subpixel(left, right, whole, valid)
+    # The parabola through three correlation samples still leans towards the whole pixel on
+    # a smooth texture (seen 12.376; 12.147 for 12.2); locked, the error would be the full 0.4 px.
+    assert np.median(refined[valid]) == pytest.approx(12.4, abs=0.08)
