@@ -34,9 +34,10 @@ Method (every step in SI units, camera frame x right, y down, z forward):
    capture's own plate: the footprint is laid on bare plate, its heights there are hidden
    and filled from around as the item's reference is, and the fill's RMS error is the
    noise term, so white and correlated error and the interpolation's own error are in it);
-   the edge-position uncertainty of the boundary strip; the method's own error
-   on noiseless depth (2 %); the shape prior's; and the depth scale's (1 % unless the
-   plate rim measured it).
+   for stereo depth, the matcher's sub-pixel disparity error (STEREO_DISPARITY_SD_PX); the
+   edge-position uncertainty of the boundary strip; the method's own error on noiseless
+   depth (2 %); the shape prior's; and the depth scale's (1 % unless the plate rim
+   measured it).
 7. The plate's rim, whenever the plate's diameter is given, checks the depth scale: its
    outer edge, found in the rgb image (plane.find_plate_outline; the plate mask's contour
    when that fails and a mask is given), traced onto the plane at the lip's height must
@@ -93,6 +94,12 @@ ROUNDED_GAP_FILL = 2.0 / 3.0
 # the footprint is the noise term of volume_ml_sd (white and correlated sensor error alike,
 # whatever its correlation length, and the interpolation's own error with it).
 PROBES = 12
+# Stereo depth: the matcher's sub-pixel disparity error, which is correlated over a surface
+# (it depends on the disparity's fraction, the same across a flat top), so it moves an item's
+# mean height by dZ = Z^2 / (f B) times it. 0.15 px is what the refined matcher shows on the
+# simulator's FOODCAM captures (bench.stereo_accuracy: 21 % RMS volume error at 15.6 mm mean
+# height and 23.4 mm of depth per pixel of disparity, 0.14 px).
+STEREO_DISPARITY_SD_PX = 0.15
 MIN_PROBES = 4
 # The method's own error on noiseless depth (edge strips of 3 mm pixels, the share of an
 # occluded gap that is food, the reference surface under the item): the RMS relative error
@@ -644,7 +651,11 @@ def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, lab
     s3 = scale**3
     v_ml = v_m3 * s3 * M3_TO_ML
     sd_method = METHOD_RELATIVE_SD * v_m3
-    sd_geom = np.sqrt(sd_noise**2 + sd_edge**2 + sd_shape**2 + sd_method**2) * s3 * M3_TO_ML
+    sd_stereo = 0.0
+    if inputs.depth_m is None and inputs.stereo is not None:
+        z_item = float(np.median(cond.depth_m[(own > 0) & cond.valid])) if ((own > 0) & cond.valid).any() else z_med
+        sd_stereo = fp_m2 * z_item**2 / (inputs.stereo.intrinsics.fx * inputs.stereo.baseline_m) * STEREO_DISPARITY_SD_PX
+    sd_geom = np.sqrt(sd_noise**2 + sd_edge**2 + sd_shape**2 + sd_method**2 + sd_stereo**2) * s3 * M3_TO_ML
     sd_ml = float(np.sqrt(sd_geom**2 + (3.0 * scale_sd * v_ml) ** 2))
     if v_ml < 0:
         warns.append("the item measures below the plate (negative volume): reported as 0")
