@@ -22,8 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bench.machine import describe
-from bench.volume_accuracy import _row
-from client_sim.scene import PLATE_FOODS
+from bench.volume_accuracy import _row, capture_that_fits, cycled_plate_meal
 from client_sim.stereo import make_stereo_capture
 from server.pipeline.volume import measure_scene
 
@@ -33,17 +32,7 @@ def run(n: int, seed: int) -> tuple[dict, list[float], int]:
     times, failures = [], 0
     for i in tqdm(range(n), desc="stereo", file=sys.stderr, leave=False):
         rng = np.random.default_rng([seed, i])
-        k = int(rng.integers(1, 4))
-        others = [f for f in PLATE_FOODS if f != PLATE_FOODS[i % len(PLATE_FOODS)]]
-        meal = [PLATE_FOODS[i % len(PLATE_FOODS)]] + [str(x) for x in rng.choice(others, size=k - 1, replace=False)]
-        while True:
-            try:
-                cap = make_stereo_capture(rng, foods=meal, with_masks=True)
-                break
-            except ValueError:
-                if len(meal) == 1:
-                    raise
-                meal = meal[:-1]  # the foods do not fit on one plate: drop one
+        cap = capture_that_fits(lambda m: make_stereo_capture(rng, foods=m, with_masks=True), cycled_plate_meal(rng, i))
         inputs = cap.to_inputs()
         items = cap.truth["items"]
         t0 = time.perf_counter()

@@ -36,6 +36,27 @@ def _row(name: str, errs: list[float], within: list[bool]) -> str:
     return f"{name:<16} {len(e):>4} {e.mean():>+7.2f} {np.abs(e).mean():>6.2f} {med:>+7.2f} {q3 - q1:>6.2f} {100.0 * np.mean(within):>6.1f}"
 
 
+def cycled_plate_meal(rng: np.random.Generator, i: int) -> list[str]:
+    """A random plate meal of 1-3 foods whose first food cycles through all plate foods with
+    the capture index i, so that every food gets a share of the captures."""
+    k = int(rng.integers(1, 4))
+    first = PLATE_FOODS[i % len(PLATE_FOODS)]
+    others = [f for f in PLATE_FOODS if f != first]
+    return [first] + [str(x) for x in rng.choice(others, size=k - 1, replace=False)]
+
+
+def capture_that_fits(make, meal: list[str]):
+    """make(meal) -> capture, dropping the meal's last food while the foods do not fit on one
+    plate (the simulator raises ValueError)."""
+    while True:
+        try:
+            return make(meal)
+        except ValueError:
+            if len(meal) == 1:
+                raise
+            meal = meal[:-1]
+
+
 def run(profile: str, n: int, seed: int, tilt: float | None, plate_mask: bool, foods: list[str] | None) -> dict:
     per_food: dict[str, list[tuple[float, bool, float, float]]] = defaultdict(list)
     times = []
@@ -45,23 +66,8 @@ def run(profile: str, n: int, seed: int, tilt: float | None, plate_mask: bool, f
     scale_missing = 0
     for i in tqdm(range(n), desc=profile, file=sys.stderr, leave=False):
         rng = np.random.default_rng([seed, i])
-        meal = None
-        if foods:
-            meal = [foods[i % len(foods)]]
-        else:
-            # Random plate meals of 1-3 foods, each capture's first food cycling through all
-            # plate foods so that every food gets a share of the captures.
-            k = int(rng.integers(1, 4))
-            others = [f for f in PLATE_FOODS if f != PLATE_FOODS[i % len(PLATE_FOODS)]]
-            meal = [PLATE_FOODS[i % len(PLATE_FOODS)]] + [str(x) for x in rng.choice(others, size=k - 1, replace=False)]
-        while True:
-            try:
-                cap = make_capture(rng, profile=profile, foods=meal, with_masks=True, tilt_deg=tilt)
-                break
-            except ValueError:
-                if len(meal) == 1:
-                    raise
-                meal = meal[:-1]  # the foods do not fit on one plate: drop one
+        meal = [foods[i % len(foods)]] if foods else cycled_plate_meal(rng, i)
+        cap = capture_that_fits(lambda m: make_capture(rng, profile=profile, foods=m, with_masks=True, tilt_deg=tilt), meal)
         inputs = cap.to_inputs()
         items = cap.truth["items"]
         masks = [inputs.masks == it["mask_index"] for it in items]

@@ -170,10 +170,11 @@ def local_plane(points_m: np.ndarray, global_plane: Plane, *, threshold_m: float
         return None
 
 
-def outline_points(mask: np.ndarray) -> np.ndarray:
+def outline_points(mask: np.ndarray, edge_margin_px: int = 1) -> np.ndarray:
     """(N, 2) rgb pixel points (u, v) on the outer outline of a mask, cut where the image edge
-    cuts it. OpenCV traces the centres of the outermost mask pixels; the outline proper is half
-    a pixel further out, along the contour's outward normal."""
+    cuts it (contour points within edge_margin_px of the border are dropped). OpenCV traces the
+    centres of the outermost mask pixels; the outline proper is half a pixel further out, along
+    the contour's outward normal."""
     m = np.asarray(mask, dtype=np.uint8)
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
@@ -187,7 +188,8 @@ def outline_points(mask: np.ndarray) -> np.ndarray:
     if ((c - c.mean(0)) * normal).sum() < 0:
         normal = -normal
     h, w = m.shape
-    keep = (c[:, 0] > 1) & (c[:, 0] < w - 2) & (c[:, 1] > 1) & (c[:, 1] < h - 2)
+    e = edge_margin_px
+    keep = (c[:, 0] > e) & (c[:, 0] < w - 1 - e) & (c[:, 1] > e) & (c[:, 1] < h - 1 - e)
     return c[keep] + 0.5 * normal[keep]
 
 

@@ -527,29 +527,10 @@ def _hull_areas(mask: np.ndarray, frac: np.ndarray, area_px: np.ndarray, di: Int
 
 
 def _outline_rays(mask: np.ndarray, rgb: Intrinsics, max_points: int = 200) -> np.ndarray:
-    """(M, 3) camera rays (z = 1) through the outer outline of an rgb mask.
-
-    OpenCV traces the centres of the outermost mask pixels; the outline proper lies half a
-    pixel further out, along the contour's outward normal.
-    """
-    m = np.asarray(mask, dtype=np.uint8)
-    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        return np.zeros((0, 3))
-    c = max(contours, key=cv2.contourArea)[:, 0, :].astype(np.float64)
-    if len(c) < 8:
-        return np.zeros((0, 3))
-    tangent = np.roll(c, -2, axis=0) - np.roll(c, 2, axis=0)
-    normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
-    # Make the normals point outward (away from the centroid on average).
-    if ((c - c.mean(0)) * normal).sum() < 0:
-        normal = -normal
-    h, w = m.shape
-    keep = (c[:, 0] > 0) & (c[:, 0] < w - 1) & (c[:, 1] > 0) & (c[:, 1] < h - 1)  # not cut by the image edge
-    c, normal = c[keep], normal[keep]
-    step = max(1, len(c) // max_points)
-    p = c[::step] + 0.5 * normal[::step]
+    """(M, 3) camera rays (z = 1) through the outer outline of an rgb mask (plane.outline_points,
+    keeping points up to the image's last pixel), at most about max_points of them."""
+    p = outline_points(mask, edge_margin_px=0)
+    p = p[:: max(1, len(p) // max_points)]
     return np.stack([(p[:, 0] - rgb.cx) / rgb.fx, (p[:, 1] - rgb.cy) / rgb.fy, np.ones(len(p))], axis=1)
 
 
