@@ -24,8 +24,12 @@ Method (every step in SI units, camera frame x right, y down, z forward):
    empty, and what remains (one footprint at a mean height) is the unbiased value for a
    random edge position within the pixel. For rounded foods the gap behind the occluding
    contour is mostly food (for a circular edge profile two thirds of the gap under the line
-   of sight, at any tilt), so 2/3 of the excess is kept. For walled classes the edge band is
-   as wide as the sensor's smoothing reaches (RING_PX), which spreads a wall's gap.
+   of sight, at any tilt), so 2/3 of the excess is kept, and only on triangles across the
+   item's outline: a triangle wholly inside it is seen surface (a slope falling away from
+   the camera spans more than its rays' footprint at its top, yet hides nothing). For heaps
+   of small spheres the envelope ends at the pieces' outline and the share is geometric,
+   sphere_gap_fill. For walled classes the edge band is as wide as the sensor's smoothing
+   reaches (RING_PX), which spreads a wall's gap, and takes in plate seen inside the outline.
 5. Shape priors (shapes.py) replace or correct the height integral for classes whose
    visible top hides an undercut or air: a whole egg (a spheroid fitted to the surface and
    the rgb outline), chickpeas (a packing of spheres), broccoli (crowns on stems), fries
@@ -84,6 +88,22 @@ M3_TO_ML = 1e6
 MAX_OUTSIDE_DEPTH = 0.10
 # Classes that are prisms with vertical walls: behind an occluding edge there is no food.
 WALLED_CLASSES = frozenset({"brownie", "french_fries", "cucumber"})
+# Heaps of small spheres: the chickpea prior's solid fractions are defined on the pieces'
+# envelope, the column under each one down from its equator, which ends at the outline, so
+# only a little of the gap behind an edge piece is envelope (sphere_gap_fill).
+SPHERE_CLASSES = frozenset({"chickpeas"})
+
+
+def sphere_gap_fill(view_rad: float) -> float:
+    """Share of the occluded gap behind a sphere resting on the plate that lies inside its
+    envelope (the column under it down from the equator), seen at view_rad from the plane's
+    normal. In a section through the sphere (r = 1) the line of sight grazes it at
+    (cos t, 1 + sin t) and meets the plate (1 + sin t) tan t further on; the gap under it is
+    (1 + sin t)^2 tan t / 2, and the envelope beyond the grazing point is
+    (1 - cos t) + (t - sin t cos t) / 2. 0 seen from straight above, 0.28 at 30 degrees."""
+    t = float(np.clip(view_rad, 1e-6, 1.5))
+    gap = 0.5 * (1.0 + np.sin(t)) ** 2 * np.tan(t)
+    return float(((1.0 - np.cos(t)) + 0.5 * (t - np.sin(t) * np.cos(t))) / gap)
 # Share of the occluded gap behind a rounded edge that is food: for a circular edge profile
 # seen at angle t from the vertical, the gap under the line of sight is (1/2) R^2 sin^3 t /
 # cos t and the food in it tends to 2/3 of that as t -> 0 (0.63 at 30 degrees).
@@ -175,7 +195,7 @@ def _tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return 0.5 * ((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0]))
 
 
-def pixel_volumes(z_m: np.ndarray, rays: np.ndarray, plane: Plane, boundary: np.ndarray, z_pos_m: np.ndarray | None = None, gap_fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def pixel_volumes(z_m: np.ndarray, rays: np.ndarray, plane: Plane, boundary: np.ndarray, z_pos_m: np.ndarray | None = None, gap_fill: float = 0.0, inside: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Volume under the height field, shared out to the depth pixels (vertices).
 
     z_m : (h, w) heights to integrate, metres (NaN = unknown; triangles touching one are
@@ -210,6 +230,9 @@ def pixel_volumes(z_m: np.ndarray, rays: np.ndarray, plane: Plane, boundary: np.
         A = sign * _tri_area(ab[sl[0]], ab[sl[1]], ab[sl[2]])
         A0 = np.abs(A0)
         edge = boundary[sl[0]] | boundary[sl[1]] | boundary[sl[2]]
+        if inside is not None:
+            n_in = inside[sl[0]].astype(int) + inside[sl[1]] + inside[sl[2]]
+            edge &= (n_in > 0) & (n_in < 3)
         # The rays' footprint on a plane at the triangle's highest vertex: central
         # projection onto parallel planes scales areas by the square of their distance.
         zt = np.maximum(np.maximum(zp[sl[0]], zp[sl[1]]), zp[sl[2]])
@@ -583,11 +606,19 @@ def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, lab
     boundary = (fractions[k] > 1e-3) & (fractions[k] < 1 - 1e-3)
     boundary |= (item_px ^ ndimage.binary_erosion(item_px)) | (item_px ^ ndimage.binary_dilation(item_px))
     gap_fill = 0.0 if label in WALLED_CLASSES else ROUNDED_GAP_FILL
+    if label in SPHERE_CLASSES:
+        ray_c = rays[item_px].mean(axis=0)
+        gap_fill = sphere_gap_fill(float(np.arccos(abs(ray_c @ plane.normal) / np.linalg.norm(ray_c))))
     if label in WALLED_CLASSES:
         # The sensor's smoothing spreads an occluding wall's gap over the pixels within its
         # reach of the outline (RING_PX), and behind a wall any such excess is empty.
         boundary |= (item_px ^ ndimage.binary_erosion(item_px, iterations=RING_PX)) | (item_px ^ ndimage.binary_dilation(item_px, iterations=RING_PX))
-    vol_px, area_px = pixel_volumes(height, rays, plane, boundary, z_pos_m=z_f, gap_fill=gap_fill)
+        # Plate seen inside the outline (between slices or sticks that one mask joins) is
+        # edge too: the walls that face it occlude plate, not food.
+        bare = item_px & np.isfinite(height) & (np.abs(height) < thr_plate)
+        if bare.any():
+            boundary |= ndimage.binary_dilation(bare, iterations=RING_PX) & ndimage.binary_dilation(item_px, iterations=RING_PX)
+    vol_px, area_px = pixel_volumes(height, rays, plane, boundary, z_pos_m=z_f, gap_fill=gap_fill, inside=None if label in WALLED_CLASSES else item_px)
     v_m3 = float((own * vol_px).sum())
     fp_m2 = float((np.clip(fractions[k], 0, 1) * area_px).sum())
 

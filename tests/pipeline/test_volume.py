@@ -28,11 +28,38 @@ def test_spherical_cap(tilt):
     # Noiseless depth at 3.2 mm pixels: the piecewise-linear surface and the random position
     # of the edge within a pixel leave ~0.5 %. This cap meets the plate at 64 degrees, steeper
     # than the line of sight at 30 degrees tilt, so the back of its base is hidden; the gap
-    # is filled to 2/3 (the circular-profile share), which leaves about -3 %: bound 4 %.
+    # is filled to 2/3 (the circular-profile share), which leaves about -2 %: bound 2.5 %.
     err, item = _rel_err(CAP, "rice", Pose(tilt_deg=tilt, distance_m=0.4))
-    assert abs(err) < (0.02 if tilt == 0 else 0.04)
+    assert abs(err) < (0.01 if tilt == 0 else 0.025)
     assert item.method == "height_integral"
     assert item.max_height_mm == pytest.approx(25.0, abs=1.0)
+
+
+@pytest.mark.parametrize("tilt", [15.0, 30.0])
+def test_a_visible_slope_away_from_the_camera_is_counted_whole(tilt):
+    # A low cap (it meets the plate at 33 degrees) is seen whole at 30 degrees tilt: its far
+    # slope spans more plane area than its rays' footprint at the top, yet nothing is hidden.
+    # Only triangles across the outline can hide a gap; crediting the far slope at 2/3 as
+    # well lost 0.6 % here and 1.6 % more on the steep cap above.
+    low = SphericalCap(r_m=0.04, h_m=0.012)
+    err, _ = _rel_err(low, "rice", Pose(tilt_deg=tilt, distance_m=0.4), depth_ss=4)
+    assert abs(err) < 0.003
+
+
+@pytest.mark.parametrize("deg", [10.0, 20.0, 30.0])
+def test_sphere_gap_fill_is_the_envelope_share_of_the_gap(deg):
+    # The section of a unit sphere on the plate, sampled on a fine grid: of the plate-side
+    # region hidden under the grazing line of sight, the share inside the envelope (|x| <= 1,
+    # under the upper half circle) is what sphere_gap_fill states in closed form.
+    from server.pipeline.volume import sphere_gap_fill
+
+    t = np.radians(deg)
+    top = 1.0 + np.sin(t)  # the grazing point is (cos t, top)
+    x, y = np.meshgrid(np.linspace(np.cos(t), np.cos(t) + top * np.tan(t), 1500), np.linspace(0.0, top, 1500))
+    hidden = y <= top - (x - np.cos(t)) / np.tan(t)  # under the line of sight from the grazing point
+    envelope = (np.abs(x) <= 1.0) & (y <= 1.0 + np.sqrt(np.clip(1.0 - x**2, 0.0, None)))
+    assert sphere_gap_fill(t) == pytest.approx((hidden & envelope).sum() / hidden.sum(), abs=0.01)
+    assert sphere_gap_fill(1e-3) < 0.01  # from straight above, nothing behind the outline
 
 
 @pytest.mark.parametrize("tilt,dist", [(0.0, 0.35), (20.0, 0.45), (30.0, 0.4)])
