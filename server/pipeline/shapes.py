@@ -186,8 +186,9 @@ class FloretsOnStems:
     quarter to a third of the crown's radius).
 
     relative_sd: the crown-height fit on 3 mm depth pixels and the uncounted stem. Measured on
-    exact-depth simulator captures (`bench.volume_accuracy --profiles ideal`, 18 items): RMS
-    10.8 %, of which 2 % is the height integral's own (volume.METHOD_RELATIVE_SD): 11 %.
+    exact-depth simulator captures (`bench.volume_accuracy --profiles ideal --seed 7`, 19
+    items): RMS 11.2 %, of which 1.5 % is the height integral's own
+    (volume.METHOD_RELATIVE_SD): 11 %.
     """
 
     method = "florets_prior"
