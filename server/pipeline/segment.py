@@ -27,11 +27,16 @@ Post-processing (pure numpy/OpenCV):
        GrabCut on a crop around it, seeded from the model's probabilities (>= 0.95 food,
        >= 0.5 probably food, >= 0.1 probably not, below that not), so its edges follow the
        image's colours instead of the model's 4-pixel mask cells. A cut that keeps less than
-       half or more than 1.5 times the model's area is taken as a failure and not used.
+       half or more than 1.5 times the model's area is taken as a failure and not used;
+    6. food masks do not overlap: a pixel that two or more food masks claim goes to the one
+       whose model probability is highest there (a pixel sees one surface). Overlaps came from
+       masks spilling onto a neighbouring food (most often after the edge re-cut); the volume
+       stage shares such pixels between the items, so each took part of the other's volume.
 The session is created once; `segment` keeps no state, so threads may share one instance.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -196,11 +201,13 @@ class OnnxSegmenter:
         return self._postprocess(self._run(rgb), rgb, hints)
 
     def _postprocess(self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()) -> Segmentation:
-        """Steps 1-5 of the module docstring on the raw outputs of `_run` for `rgb` (H, W, 3) uint8."""
+        """Steps 1-6 of the module docstring on the raw outputs of `_run` for `rgb` (H, W, 3) uint8."""
         candidates = self._candidates(*raw, rgb.shape[:2])
         hint_labels = {hint.label for hint in hints if hint.label}
-        chosen = [self._resolve(group, hint_labels, rgb) for group in self._group(candidates)]
-        items = tuple(d for d in chosen if d.label not in self.reference_classes)
+        groups = self._group(candidates)
+        chosen = [self._resolve(group, hint_labels, rgb) for group in groups]
+        food = [(d, g[0].prob) for d, g in zip(chosen, groups) if d.label not in self.reference_classes]
+        items = tuple(exclusive_masks(food, self.min_area_px))
         refs = tuple(d for d in chosen if d.label in self.reference_classes)
         return Segmentation(items=items, references=refs, model_version=self.model_version)
 
@@ -308,6 +315,26 @@ def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: 
     cv2.grabCut(crop, seeds, None, np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
     out = np.zeros((h, w), bool)
     out[y0:y1, x0:x1] = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
+    return out
+
+
+def exclusive_masks(detections: Sequence[tuple[Detection, np.ndarray]], min_area_px: int = 1) -> list[Detection]:
+    """Food detections with overlaps resolved: each pixel in two or more masks stays only in the
+    mask whose probability (the (H, W) array paired with each detection) is highest there. A
+    detection left with fewer than min_area_px pixels is dropped."""
+    if len(detections) < 2:
+        return [d for d, _ in detections]
+    masks = np.stack([d.mask for d, _ in detections])
+    shared = masks.sum(axis=0) > 1
+    if not shared.any():
+        return [d for d, _ in detections]
+    probs = np.stack([p for _, p in detections])
+    owner = np.argmax(np.where(masks, probs, -np.inf), axis=0)
+    out = []
+    for k, (d, _) in enumerate(detections):
+        m = d.mask & ~(shared & (owner != k))
+        if m.sum() >= max(min_area_px, 1):
+            out.append(dataclasses.replace(d, mask=m, box=mask_box(m)) if m.sum() != d.mask.sum() else d)
     return out
 
 

@@ -137,8 +137,8 @@ class RestingSpheres:
     (5/3) pi r^3, where the solid is (4/3) pi r^3: the solid is 4/5 of the envelope. A heap
     several pieces deep is a random loose packing of spheres, whose solid fraction is 0.555
     (Onoda and Liniger, Phys. Rev. Lett. 64, 1990); poured heaps settle no denser than ~0.58.
-    Between the two the fraction is blended linearly in the envelope's mean height over the
-    footprint, from half a piece (one layer) to two pieces deep (a heap). The piece diameter
+    Between the two the fraction is blended linearly in the envelope's mean height (weighted
+    by volume), from half a piece (one layer) to two pieces deep (a heap). The piece diameter
     is the class's: chickpeas are 8-11 mm, 9.5 mm is used.
 
     relative_sd: packings of poured spheres range 0.55-0.60 and the heap's surface adds
@@ -154,10 +154,15 @@ class RestingSpheres:
     def estimate(self, points_m, plane, height_integral_m3, outline_rays=None, *, footprint=None, **_) -> ShapeEstimate | None:
         if height_integral_m3 <= 0:
             return None
-        area = float((footprint["area_m2"] * np.clip(footprint["frac"], 0, 1)).sum()) if footprint is not None else 0.0
-        if area <= 0:
+        if footprint is None:
             return None
-        mean_h = height_integral_m3 / area
+        # The envelope's mean height weighted by its volume, sum(h^2 a) / sum(h a): the blend
+        # applies to the volume, and plate pixels inside a loose mask (h = 0) do not dilute it.
+        h = np.clip(footprint["height_m"], 0.0, None)
+        ha = float((h * footprint["area_m2"]).sum())
+        if ha <= 0:
+            return None
+        mean_h = float((h * h * footprint["area_m2"]).sum()) / ha
         d = self.piece_diameter_m
         t = float(np.clip((mean_h - 0.5 * d) / (1.5 * d), 0.0, 1.0))
         frac = (1.0 - t) * self.single_layer + t * self.heap

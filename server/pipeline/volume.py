@@ -619,7 +619,11 @@ def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, lab
         bare = item_px & np.isfinite(height) & (np.abs(height) < thr_plate)
         if bare.any():
             boundary |= ndimage.binary_dilation(bare, iterations=RING_PX) & ndimage.binary_dilation(item_px, iterations=RING_PX)
-    vol_px, area_px = pixel_volumes(height, rays, plane, boundary, z_pos_m=z_f, gap_fill=gap_fill, inside=None if label in WALLED_CLASSES else item_px)
+    # A rounded item's outline, for the occluded gap, is where its heights meet the plate's:
+    # the food above the plate band, not the mask, whose edge a segmenter places to a pixel
+    # or two (and which may take in plate between pieces).
+    above = item_px & np.isfinite(height) & (height >= thr_plate)
+    vol_px, area_px = pixel_volumes(height, rays, plane, boundary, z_pos_m=z_f, gap_fill=gap_fill, inside=None if label in WALLED_CLASSES else above)
     v_m3 = float((own * vol_px).sum())
     fp_m2 = float((np.clip(fractions[k], 0, 1) * area_px).sum())
 

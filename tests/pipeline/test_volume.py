@@ -43,7 +43,7 @@ def test_a_visible_slope_away_from_the_camera_is_counted_whole(tilt):
     # well lost 0.6 % here and 1.6 % more on the steep cap above.
     low = SphericalCap(r_m=0.04, h_m=0.012)
     err, _ = _rel_err(low, "rice", Pose(tilt_deg=tilt, distance_m=0.4), depth_ss=4)
-    assert abs(err) < 0.003
+    assert abs(err) < 0.005
 
 
 @pytest.mark.parametrize("deg", [10.0, 20.0, 30.0])

@@ -1,0 +1,41 @@
+"""Food masks from the segmenter never overlap (segment.exclusive_masks)."""
+from __future__ import annotations
+
+import numpy as np
+
+from server.pipeline.segment import exclusive_masks
+from server.pipeline.types import Detection
+
+
+def _det(label: str, mask: np.ndarray) -> Detection:
+    ys, xs = np.nonzero(mask)
+    return Detection(label=label, score=0.9, box=(float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)), mask=mask)
+
+
+def test_a_shared_pixel_goes_to_the_mask_most_probable_there():
+    a = np.zeros((20, 30), bool)
+    a[2:12, 2:20] = True
+    b = np.zeros((20, 30), bool)
+    b[5:18, 15:28] = True  # overlaps a on rows 5-11, columns 15-19
+    pa = np.where(a, 0.9, 0.0).astype(np.float32)
+    pb = np.where(b, 0.6, 0.0).astype(np.float32)
+    pb[5:12, 18:20] = 0.95  # b is the more probable on the overlap's last two columns
+    out = exclusive_masks([(_det("rice", a), pa), (_det("egg", b), pb)])
+    assert [d.label for d in out] == ["rice", "egg"]
+    assert not (out[0].mask & out[1].mask).any()
+    assert (out[0].mask | out[1].mask).sum() == (a | b).sum()  # nothing is lost
+    assert out[0].mask[5:12, 15:18].all() and not out[0].mask[5:12, 18:20].any()
+    assert out[1].box == (15.0, 5.0, 28.0, 18.0)
+    assert out[0].box == (2.0, 2.0, 20.0, 12.0)  # rows 2-4 keep columns 18-19
+
+
+def test_masks_without_overlap_are_returned_unchanged_and_an_emptied_one_is_dropped():
+    a = np.zeros((10, 10), bool)
+    a[:5] = True
+    b = ~a
+    da, db = _det("rice", a), _det("egg", b)
+    assert exclusive_masks([(da, a.astype(np.float32)), (db, b.astype(np.float32))]) == [da, db]
+    inner = np.zeros((10, 10), bool)
+    inner[1:3, 1:3] = True  # wholly inside a, and less probable there
+    out = exclusive_masks([(da, np.full((10, 10), 0.9, np.float32)), (_det("pea", inner), np.full((10, 10), 0.5, np.float32))])
+    assert [d.label for d in out] == ["rice"]
