@@ -24,9 +24,10 @@ Method (every step in SI units, camera frame x right, y down, z forward):
    empty, and what remains (one footprint at a mean height) is the unbiased value for a
    random edge position within the pixel. For rounded foods the gap behind the occluding
    contour is mostly food (for a circular edge profile two thirds of the gap under the line
-   of sight, at any tilt), so 2/3 of the excess is kept, and only on triangles across the
-   item's outline: a triangle wholly inside it is seen surface (a slope falling away from
-   the camera spans more than its rays' footprint at its top, yet hides nothing). For heaps
+   of sight, at any tilt), so 2/3 of the excess is kept, and only on triangles at the
+   item's outline (not wholly inside it, within the smoothing's reach of it): a triangle
+   wholly inside is seen surface (a slope falling away from the camera spans more than its
+   rays' footprint at its top, yet hides nothing). For heaps
    of small spheres the envelope ends at the pieces' outline and the share is geometric,
    sphere_gap_fill. For walled classes the edge band is as wide as the sensor's smoothing
    reaches (RING_PX), which spreads a wall's gap, and takes in plate seen inside the outline.
@@ -204,7 +205,9 @@ def pixel_volumes(z_m: np.ndarray, rays: np.ndarray, plane: Plane, boundary: np.
         on its ray (default z_m; differs when heights are taken above a reference surface
         other than the plane itself); rays : (h, w, 3) camera rays (z = 1); boundary : (h, w) bool, edge pixels of
         an item (triangles touching one that span more than their rays' footprint on the
-        plane get the excess, the occluded gap, scaled by gap_fill; see the module notes).
+        plane get the excess, the occluded gap, scaled by gap_fill; see the module notes);
+        inside : (h, w) bool or None, the item's own pixels: when given, the edge triangles are
+        instead those not wholly inside it and within RING_PX of it (rounded items).
     Returns (vol_m3 (h, w), footprint_m2 (h, w)): each triangle's volume and projected area
     split equally among its three vertices.
     """
@@ -221,6 +224,10 @@ def pixel_volumes(z_m: np.ndarray, rays: np.ndarray, plane: Plane, boundary: np.
     ab0 = np.stack([(X0 - origin) @ e1, (X0 - origin) @ e2], axis=-1)
 
     h, w = z_m.shape
+    if inside is not None:
+        # The sensor's smoothing spreads the gap behind an edge over the pixels within its
+        # reach (RING_PX) of the item: triangles there are edge triangles too.
+        near_in = ndimage.binary_dilation(inside, iterations=RING_PX) if inside.any() else inside
     vol = np.zeros((h, w))
     area = np.zeros((h, w))
     corners = {"00": (slice(0, h - 1), slice(0, w - 1)), "01": (slice(0, h - 1), slice(1, w)), "10": (slice(1, h), slice(0, w - 1)), "11": (slice(1, h), slice(1, w))}
@@ -233,7 +240,8 @@ def pixel_volumes(z_m: np.ndarray, rays: np.ndarray, plane: Plane, boundary: np.
         edge = boundary[sl[0]] | boundary[sl[1]] | boundary[sl[2]]
         if inside is not None:
             n_in = inside[sl[0]].astype(int) + inside[sl[1]] + inside[sl[2]]
-            edge &= (n_in > 0) & (n_in < 3)
+            n_near = near_in[sl[0]].astype(int) + near_in[sl[1]] + near_in[sl[2]]
+            edge = (n_near > 0) & (n_in < 3)
         # The rays' footprint on a plane at the triangle's highest vertex: central
         # projection onto parallel planes scales areas by the square of their distance.
         zt = np.maximum(np.maximum(zp[sl[0]], zp[sl[1]]), zp[sl[2]])
