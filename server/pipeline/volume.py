@@ -93,18 +93,6 @@ WALLED_CLASSES = frozenset({"brownie", "french_fries", "cucumber"})
 # envelope, the column under each one down from its equator, which ends at the outline, so
 # only a little of the gap behind an edge piece is envelope (sphere_gap_fill).
 SPHERE_CLASSES = frozenset({"chickpeas"})
-
-
-def sphere_gap_fill(view_rad: float) -> float:
-    """Share of the occluded gap behind a sphere resting on the plate that lies inside its
-    envelope (the column under it down from the equator), seen at view_rad from the plane's
-    normal. In a section through the sphere (r = 1) the line of sight grazes it at
-    (cos t, 1 + sin t) and meets the plate (1 + sin t) tan t further on; the gap under it is
-    (1 + sin t)^2 tan t / 2, and the envelope beyond the grazing point is
-    (1 - cos t) + (t - sin t cos t) / 2. 0 seen from straight above, 0.28 at 30 degrees."""
-    t = float(np.clip(view_rad, 1e-6, 1.5))
-    gap = 0.5 * (1.0 + np.sin(t)) ** 2 * np.tan(t)
-    return float(((1.0 - np.cos(t)) + 0.5 * (t - np.sin(t) * np.cos(t))) / gap)
 # Share of the occluded gap behind a rounded edge that is food: for a circular edge profile
 # seen at angle t from the vertical, the gap under the line of sight is (1/2) R^2 sin^3 t /
 # cos t and the food in it tends to 2/3 of that as t -> 0 (0.63 at 30 degrees).
@@ -128,6 +116,18 @@ MIN_PROBES = 4
 # the foods without a shape prior, seed 7, not the benchmark's:
 # `python -m bench.volume_accuracy --n 72 --profiles ideal --seed 7`).
 METHOD_RELATIVE_SD = 0.015
+
+
+def sphere_gap_fill(view_rad: float) -> float:
+    """Share of the occluded gap behind a sphere resting on the plate that lies inside its
+    envelope (the column under it down from the equator), seen at view_rad from the plane's
+    normal. In a section through the sphere (r = 1) the line of sight grazes it at
+    (cos t, 1 + sin t) and meets the plate (1 + sin t) tan t further on; the gap under it is
+    (1 + sin t)^2 tan t / 2, and the envelope beyond the grazing point is
+    (1 - cos t) + (t - sin t cos t) / 2. 0 seen from straight above, 0.28 at 30 degrees."""
+    t = float(np.clip(view_rad, 1e-6, 1.5))
+    gap = 0.5 * (1.0 + np.sin(t)) ** 2 * np.tan(t)
+    return float(((1.0 - np.cos(t)) + 0.5 * (t - np.sin(t) * np.cos(t))) / gap)
 
 
 def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
@@ -237,11 +237,11 @@ def pixel_volumes(z_m: np.ndarray, rays: np.ndarray, plane: Plane, boundary: np.
         sign = np.sign(A0)
         A = sign * _tri_area(ab[sl[0]], ab[sl[1]], ab[sl[2]])
         A0 = np.abs(A0)
-        edge = boundary[sl[0]] | boundary[sl[1]] | boundary[sl[2]]
-        if inside is not None:
+        if inside is None:
+            edge = boundary[sl[0]] | boundary[sl[1]] | boundary[sl[2]]
+        else:
             n_in = inside[sl[0]].astype(int) + inside[sl[1]] + inside[sl[2]]
-            n_near = near_in[sl[0]].astype(int) + near_in[sl[1]] + near_in[sl[2]]
-            edge = (n_near > 0) & (n_in < 3)
+            edge = (near_in[sl[0]] | near_in[sl[1]] | near_in[sl[2]]) & (n_in < 3)
         # The rays' footprint on a plane at the triangle's highest vertex: central
         # projection onto parallel planes scales areas by the square of their distance.
         zt = np.maximum(np.maximum(zp[sl[0]], zp[sl[1]]), zp[sl[2]])
@@ -630,8 +630,8 @@ def _measure_item(k, label, inputs, cond, rays, points, points_s, fractions, lab
     # A rounded item's outline, for the occluded gap, is where its heights meet the plate's:
     # the food above the plate band, not the mask, whose edge a segmenter places to a pixel
     # or two (and which may take in plate between pieces).
-    above = item_px & np.isfinite(height) & (height >= thr_plate)
-    vol_px, area_px = pixel_volumes(height, rays, plane, boundary, z_pos_m=z_f, gap_fill=gap_fill, inside=None if label in WALLED_CLASSES else above)
+    above = None if label in WALLED_CLASSES else item_px & np.isfinite(height) & (height >= thr_plate)
+    vol_px, area_px = pixel_volumes(height, rays, plane, boundary, z_pos_m=z_f, gap_fill=gap_fill, inside=above)
     v_m3 = float((own * vol_px).sum())
     fp_m2 = float((np.clip(fractions[k], 0, 1) * area_px).sum())
 
