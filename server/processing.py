@@ -27,6 +27,7 @@ from core.metadata import CaptureMetadata
 from server.blobs import BlobStore
 from server.corrections import on_new_result
 from server.db.models import Bowl, Capture, Result, ResultArtefact, ResultItem
+from server.pipeline.bowl_template import BowlTemplate
 from server.pipeline.decode import Limits, decode_capture, encode_depth_png16_mm
 from server.pipeline.inputs import CaptureInputs, Reference
 from server.pipeline.result import PIPELINE_VERSION, PipelineOutput
@@ -54,8 +55,12 @@ def resolve_reference(session: Session, meta: CaptureMetadata, study_id: str | N
             "with POST /v1/bowls and use the id it returns",
             code="unknown_bowl",
         )
-    profile = np.array([[p["radius_mm"], p["height_mm"]] for p in bowl.body.get("profile", [])], dtype=np.float64)
-    return Reference(type="bowl", bowl_id=bowl.id, bowl_profile=profile)
+    return Reference(
+        type="bowl",
+        bowl_id=bowl.id,
+        bowl_template=BowlTemplate.from_profile_json(bowl.body["profile"]),
+        bowl_capacity_sd_ml=bowl.body.get("capacity_ml_sd"),
+    )
 
 
 def _clean(value):

@@ -78,9 +78,15 @@ class QualityOut(BaseModel):
 
 
 class BowlFillOut(BaseModel):
+    """The food in a registered bowl (bowl captures only)."""
+
     bowl_id: str
-    fullness: float | None = None
+    fullness: float | None = Field(default=None, description="fill volume / the bowl's capacity")
     fill_volume_ml: float | None = None
+    fill_volume_ml_sd: float | None = None
+    level_mm: float | None = Field(default=None, description="the food's level above the bowl's bottom")
+    method: str | None = Field(default=None, description="depth, clicked (rim and level points) or area_ratio")
+    kind: str | None = Field(default=None, description="liquid (a flat level) or solid (may heap)")
 
 
 class EstimateOut(BaseModel):

@@ -432,7 +432,15 @@ def decode_capture(
         items=items,
         reference=reference,
         gravity=tuple(metadata.gravity) if metadata.gravity else None,
+        bowl_observation=_bowl_observation(metadata),
     )
+
+
+def _bowl_observation(metadata: CaptureMetadata) -> tuple[np.ndarray, np.ndarray] | None:
+    obs = metadata.bowl_observation
+    if obs is None:
+        return None
+    return np.asarray(obs.rim_points, dtype=np.float64), np.asarray(obs.level_points, dtype=np.float64)
 
 
 def encode_depth_png16_mm(depth_m: np.ndarray) -> bytes:

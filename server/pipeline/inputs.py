@@ -11,19 +11,21 @@ from typing import Literal
 import numpy as np
 
 from core.camera import Intrinsics
+from server.pipeline.bowl_template import BowlTemplate
 
 ReferenceType = Literal["plate", "bowl", "none"]
 
 
 @dataclass(frozen=True)
 class Reference:
-    """What the food stands on. diameter_mm only for plates; bowl_profile for bowls."""
+    """What the food stands on. diameter_mm only for plates; for a registered bowl its interior
+    (bowl_template) and the sd of its measured capacity."""
 
     type: ReferenceType = "none"
     diameter_mm: float | None = None
     bowl_id: str | None = None
-    # (K, 2) float64 [radius_mm, height_mm] from the bottom centre to the rim.
-    bowl_profile: np.ndarray | None = None
+    bowl_template: BowlTemplate | None = None
+    bowl_capacity_sd_ml: float | None = None
 
 
 @dataclass(frozen=True)
@@ -74,3 +76,5 @@ class CaptureInputs:
     items: tuple[ItemHint, ...] = ()
     reference: Reference = field(default_factory=Reference)
     gravity: tuple[float, float, float] | None = None
+    # (rim_points (n, 2), level_points (n, 2)) rgb pixels clicked on a bowl capture, or None
+    bowl_observation: tuple[np.ndarray, np.ndarray] | None = None

@@ -38,12 +38,21 @@ def item_caption(item: dict) -> str:
     return " ".join(parts[:2]) + (f", {parts[2]}" if len(parts) > 2 else "")
 
 
-def draw_overlay(rgb: np.ndarray, item_labels: np.ndarray, items: list[dict], alpha: float = 0.45) -> np.ndarray:
-    """Blend each item's mask onto the image, outline it and write its caption.
+def draw_overlay(
+    rgb: np.ndarray,
+    item_labels: np.ndarray,
+    items: list[dict],
+    alpha: float = 0.45,
+    levels: tuple[tuple[float, np.ndarray], ...] = (),
+) -> np.ndarray:
+    """Blend each item's mask onto the image, outline it and write its caption; for a bowl,
+    draw its volume levels (the bowl paper's Fig. 4c: what a participant's app would show).
 
     rgb : (H, W, 3) uint8, RGB
-    item_labels : (H, W) integer at rgb resolution, 0 = background, k = items[k-1]
-    items : result item dicts (label, volume_ml, mass_g, ...), in k order
+    item_labels : (H, W) integer at rgb resolution, 0 = background, k = the item whose
+        mask_index is k (items[k-1] for supplied masks)
+    items : result item dicts (label, volume_ml, mass_g, mask_index, ...)
+    levels : (volume_ml, (n, 2) rgb pixels of the level's visible circle) per drawn level
     returns (H, W, 3) uint8 RGB; the inputs are not modified.
     """
     rgb = np.asarray(rgb)
@@ -53,12 +62,15 @@ def draw_overlay(rgb: np.ndarray, item_labels: np.ndarray, items: list[dict], al
     if labels.shape != rgb.shape[:2]:
         raise ValueError(f"item_labels must be {rgb.shape[:2]} like rgb, got {labels.shape}")
     colours = [_PALETTE[k % len(_PALETTE)] for k in range(len(items))]
+    # Each item's pixels carry its mask_index (its position + 1 when it has none).
+    keys = [int(item.get("mask_index") or k) for k, item in enumerate(items, start=1)]
     # Blend every item's colour in one pass: a colour image through a lookup table of
     # label -> colour, blended with the photo where an item is.
-    lut = np.zeros((len(items) + 1, 3), np.uint8)
-    if items:
-        lut[1:] = colours
-    on = (labels > 0) & (labels <= len(items))
+    lut = np.zeros((max(keys, default=0) + 1, 3), np.uint8)
+    for key, colour in zip(keys, colours):
+        lut[key] = colour
+    on = (labels > 0) & (labels < len(lut))
+    on &= lut[np.where(on, labels, 0)].any(axis=-1)
     paint = lut[np.where(on, labels, 0)]
     out = rgb.copy()
     cv2.copyTo(cv2.addWeighted(rgb, 1.0 - alpha, paint, alpha, 0.0), on.astype(np.uint8), out)
@@ -66,7 +78,7 @@ def draw_overlay(rgb: np.ndarray, item_labels: np.ndarray, items: list[dict], al
     scale = max(0.4, min(rgb.shape[:2]) / 800.0)
     thickness = max(1, int(round(scale * 2)))
     placed: list[tuple[int, int, int, int]] = []  # caption boxes drawn so far (x0, y0, x1, y1)
-    for k, (item, colour) in enumerate(zip(items, colours), start=1):
+    for k, item, colour in zip(keys, items, colours):
         m = (labels == k).astype(np.uint8)
         rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
         if not len(rows):
@@ -90,6 +102,20 @@ def draw_overlay(rgb: np.ndarray, item_labels: np.ndarray, items: list[dict], al
         placed.append((x, y - th - base, x + tw + 2, y + base))
         cv2.rectangle(canvas, (x, y - th - base), (x + tw + 2, y + base), (0, 0, 0), -1)
         cv2.putText(canvas, text, (x + 1, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness, cv2.LINE_AA)
+    for volume_ml, pts in levels:
+        poly = np.round(np.asarray(pts)).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(canvas, [poly], False, (255, 255, 255), 1, cv2.LINE_AA)
+        x, y = (int(v) for v in poly[np.argmax(poly[:, 0, 0]), 0])
+        cv2.putText(
+            canvas,
+            f"{volume_ml:.0f} mL",
+            (x + 3, y),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.35 * scale / 0.4,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     return canvas
 
 

@@ -6,6 +6,7 @@
     condition   depth.condition_depth      confidence, outliers off the items, smoothing
     support     support.fit_support        the plane the food stands on
     scale       plate_rim.plate_scale      the depth scale checked against the plate's diameter
+    (a bowl capture instead: bowl_capture.bowl_volumes, the food from the bowl's fill level)
     per item:
       heights      heights.height_field      heights above the reference surface
       integral     integral.integrate        the height integral in the plane frame
@@ -35,6 +36,7 @@ from core.camera import Intrinsics
 from core.errors import DegenerateGeometry, InvalidInput
 from core.threads import limit_numeric_threads
 from server.pipeline.align import area_fractions
+from server.pipeline.bowl_capture import BowlParams, bowl_volumes
 from server.pipeline.depth import (
     ConditionedDepth,
     DepthMap,
@@ -64,6 +66,7 @@ class PipelineParams:
     """Every stage's parameters; each stage reads only its own."""
 
     stereo: StereoParams = field(default_factory=StereoParams)
+    bowl: BowlParams = field(default_factory=BowlParams)
     depth: DepthParams = field(default_factory=DepthParams)
     footprint: FootprintParams = field(default_factory=FootprintParams)
     support: SupportParams = field(default_factory=SupportParams)
@@ -118,7 +121,19 @@ def run_pipeline(
     rgb_i = inputs.rgb_intrinsics
     masks = [item.mask for item in found.items]
     quality_warnings: list[str] = []
-    if depth is None:
+    bowl, levels, positions = None, (), None
+    if inputs.reference.type == "bowl":
+        with timer("bowl"):
+            outcome = bowl_volumes(inputs, found, params.bowl)
+        volumes, bowl, levels = outcome.volumes, outcome.bowl, outcome.levels
+        reference = {"type": "bowl", "bowl_id": inputs.reference.bowl_id}
+        quality = Quality(
+            valid_depth_fraction=None if depth is None else round(float((depth.depth_m > 0).mean()), 4),
+            stability=None,
+            warnings=tuple(outcome.fill.warnings),
+        )
+        scale, depth_used = DepthScale(relative_sd=0.0), None
+    elif depth is None:
         volumes, reference, quality = _rgb_only(inputs, found)
         scale, depth_used = DepthScale(), None
     else:
@@ -184,7 +199,7 @@ def run_pipeline(
 
     with timer("nutrition"):
         results = tuple(item_result(item, vol, foods) for item, vol in zip(found.items, volumes))
-        if depth is not None:
+        if positions is not None:
             results = tuple(at_position(r, p) for r, p in zip(results, positions))
     with timer("artefacts"):
         labels = found.label_image((rgb_i.height, rgb_i.width))
@@ -192,13 +207,14 @@ def run_pipeline(
             item_labels=labels,
             reference_labels=found.reference_image((rgb_i.height, rgb_i.width)),
             depth_used_m=depth_used,
-            overlay_rgb=draw_overlay(inputs.rgb, labels, [r.to_dict() for r in results]),
+            overlay_rgb=draw_overlay(inputs.rgb, labels, [r.to_dict() for r in results], levels=levels),
         )
     return PipelineOutput(
         items=results,
         reference=reference,
         quality=quality,
         scale_relative_sd=scale.relative_sd if depth is not None else 0.0,
+        bowl=bowl,
         model_version=found.model_version,
         nutrient_db_version=foods.version() if foods is not None else None,
         artefacts=artefacts,

@@ -125,6 +125,15 @@ def test_sim_run_registers_bowls_or_says_why_not(app_client, tmp_path):
     # a 12 MP ruler photo with 1.5 px clicks: the ruler fit's capacity error is a fraction of a
     # percent (bench.bowls); 3 % still catches a unit or scale mistake
     assert bowl["capacity_ml"] == pytest.approx(reg["truth"]["capacity_ml"], rel=0.03)
+    # The capture measured against it: the soup's volume from the bowl's fill level, reported in
+    # result.bowl and as the item's volume. ARCore-like depth, a hand-held phone: bench.bowls
+    # finds median errors well under 3 % and a tail; 15 % catches a wrong template or level.
+    result = row["response"]["result"]
+    assert result["bowl"]["bowl_id"] == reg["bowl_id"] and 0 < result["bowl"]["fullness"] < 1
+    (item,) = result["items"]
+    assert item["volume_ml"] == pytest.approx(row["truth"]["items"][0]["volume_ml"], rel=0.15)
+    assert item["volume_ml"] == pytest.approx(result["bowl"]["fill_volume_ml"], abs=0.01)
+    assert item["volume_kind"] == "liquid"
 
 
 def test_client_error_is_not_retried(app_client):
