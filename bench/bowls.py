@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from bench.machine import describe
+from bench.results_doc import records
 from client_sim.bowls import TABLE1, bowl_capture, ruler_photo, table1_bowl
 from core.camera import Intrinsics
 from core.errors import FoodvolError
@@ -245,6 +246,7 @@ def fill(rng: np.random.Generator, per_bowl: int) -> None:
         _summary(f"solids, {key}", rel, pts, z)
 
 
+@records("bowls")
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reps", type=int, default=3, help="ruler photos per bowl and resolution (landmarks)")

@@ -29,6 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.machine import describe  # noqa: E402
+from bench.results_doc import records  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,7 +39,8 @@ def _edges(mask: np.ndarray) -> np.ndarray:
     return cv2.dilate(m8 - cv2.erode(m8, np.ones((3, 3), np.uint8)), np.ones((2, 2), np.uint8)) > 0
 
 
-def main() -> int:
+@records("real_photos")
+def main(argv: list[str] | None = None) -> int:
     from bench.nutrition5k_masks import default_data
     from core.food_classes import GENERIC_FOOD, REFERENCE_CLASSES
     from models.data import read_coco
@@ -54,7 +56,7 @@ def main() -> int:
     parser.add_argument(
         "--no-ellipses", action="store_true", help="no rim ellipses: the model's plates and bowls alone"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.coco:
         sets = [(args.coco, args.images)]
     else:

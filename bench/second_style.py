@@ -30,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.machine import describe  # noqa: E402
+from bench.results_doc import records  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -162,13 +163,14 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
         )
 
 
-def main() -> int:
+@records("second_style")
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=ROOT / "models" / "foodseg.onnx")
     parser.add_argument("--n", type=int, default=60)
     parser.add_argument("--seed", type=int, default=77)
     parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     run(args.model, args.n, args.seed, args.threads)
     return 0
 
