@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from server.pipeline.detections import Detection
+from server.pipeline.masks import hull_points
 
 
 @dataclass(frozen=True)
@@ -160,8 +161,7 @@ def regularise_outline(mask: np.ndarray, min_ellipse_iou: float = 0.9) -> np.nda
     opened = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(opened if opened.any() else mask.astype(np.uint8))
     mask = lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) if n > 1 else mask
-    pts = cv2.findNonZero(mask.astype(np.uint8))
-    hull_pts = cv2.convexHull(pts)
+    hull_pts = hull_points(mask)
     hull = np.zeros(mask.shape, np.uint8)
     cv2.fillConvexPoly(hull, hull_pts, 1)
     hull = hull.astype(bool)

@@ -15,6 +15,15 @@ def mask_box(mask: np.ndarray) -> tuple[float, float, float, float]:
     return (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1))
 
 
+def hull_points(mask: np.ndarray) -> np.ndarray | None:
+    """The convex hull of a (H, W) mask's pixels as OpenCV points (K, 1, 2) int32, or None for an
+    empty mask. Hulled from the outer contours: the same hull as of every pixel, far fewer points."""
+    contours, _ = cv2.findContours(np.asarray(mask, dtype=np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    return cv2.convexHull(np.concatenate(contours))
+
+
 def outline_points(mask: np.ndarray, edge_margin_px: int = 1) -> np.ndarray:
     """(N, 2) rgb pixel points (u, v) on the outer outline of a mask, cut where the image edge
     cuts it (contour points within edge_margin_px of the border are dropped). OpenCV traces the

@@ -61,6 +61,7 @@ from core.food_classes import REFERENCE_CLASSES
 from server.pipeline.containers import fill_missing_references, find_ellipses, regularise_outline
 from server.pipeline.detections import Detection, ScoredSegmentation, Segmentation
 from server.pipeline.inputs import ItemHint
+from server.pipeline.masks import mask_box
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +148,8 @@ class OnnxSegmenter:
         self.reference_classes = frozenset(reference_classes)
 
         options = ort.SessionOptions()
+        # Spinning worker threads would burn the cores that concurrent captures need.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if intra_op_threads is not None:
             options.intra_op_num_threads = int(intra_op_threads)
         try:
@@ -457,9 +460,3 @@ def _group_scores(group: list[_Candidate]) -> dict[str, float]:
     for c in group:
         out[c.label] = max(out.get(c.label, 0.0), c.score)
     return out
-
-
-def mask_box(mask: np.ndarray) -> tuple[float, float, float, float]:
-    """(H, W) bool -> x0 y0 x1 y1 in pixels (exclusive ends), the mask's bounding box."""
-    ys, xs = np.nonzero(mask)
-    return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)

@@ -30,7 +30,7 @@ from server.pipeline.depth import ConditionedDepth
 from server.pipeline.footprint import Footprints
 from server.pipeline.heights import HeightField
 from server.pipeline.integral import Integral
-from server.pipeline.masks import outline_points
+from server.pipeline.masks import hull_points, outline_points
 from server.pipeline.support import Plane, Support
 
 MIN_POINTS = 12
@@ -447,11 +447,11 @@ def plate_in_hull_m2(
     mask : (H, W) bool rgb mask; frac : (h, w) the item's area fraction per depth pixel;
     area_px : (h, w) plane-frame area of each depth pixel (m^2)."""
     m = np.asarray(mask, dtype=np.uint8)
-    pts = cv2.findNonZero(m)
+    pts = hull_points(m)
     if pts is None:
         return 0.0
     hull = np.zeros_like(m)
-    cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
+    cv2.fillConvexPoly(hull, pts, 1)
     hull_frac = area_fractions(hull.astype(bool), depth, rgb)
     return float(np.sum(np.clip(hull_frac - frac, 0.0, 1.0) * area_px))
 
