@@ -13,7 +13,9 @@ centre); None when nothing sensible comes out.
 `assign_named_items(named, scored, rgb)`: the segmenter's food instances matched to the
 participant's named items, in this order of evidence:
     1. an item with a point gets the instance whose mask holds the point, or else a mask cut
-       from the prompt (source "prompt");
+       from the prompt (source "prompt"); an instance holding the taps of several items (the
+       segmenter merged touching foods) is split between them along the image's colour edges
+       (watershed from the taps; source "point");
     2. an item with a box gets the instance that best fills the box (IoU of the mask's box with
        it >= 0.3), or else a mask cut from the box;
     3. the rest, together (Hungarian assignment on the class scores): an item naming a food
@@ -40,6 +42,7 @@ from scipy.optimize import linear_sum_assignment
 
 from core.food_classes import GENERIC_FOOD
 from server.pipeline.detections import Detection
+from server.pipeline.masks import mask_box
 
 Point = tuple[float, float]
 Box = tuple[float, float, float, float]
@@ -182,6 +185,7 @@ def mask_from_prompt(
                     return m
     seeds = np.full((h, w), cv2.GC_BGD, np.uint8)
     yy, xx = np.mgrid[0:h, 0:w]
+    prior = None
     if bx is not None:
         x0, y0, x1, y1 = bx
         seeds[y0:y1, x0:x1] = cv2.GC_PR_FGD
@@ -194,10 +198,12 @@ def mask_from_prompt(
         seeds[d2 <= (2.5 * r) ** 2] = cv2.GC_PR_BGD
         region = _flood_region(rgb, px, d2 <= (2.5 * r) ** 2)
         if region is not None:  # the item's extent from its colour: probably food there and just around it
-            seeds[cv2.dilate(region.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0] = cv2.GC_PR_FGD
+            prior = cv2.dilate(region.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+            seeds[prior] = cv2.GC_PR_FGD
             seeds[cv2.erode(region.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0] = cv2.GC_FGD
         else:
-            seeds[d2 <= r * r] = cv2.GC_PR_FGD
+            prior = d2 <= r * r
+            seeds[prior] = cv2.GC_PR_FGD
         seeds[d2 <= (r / 6) ** 2] = cv2.GC_FGD
     if not (seeds == cv2.GC_BGD).any():  # GrabCut needs background samples: the image's border
         seeds[[0, -1], :] = cv2.GC_BGD
@@ -212,11 +218,30 @@ def mask_from_prompt(
         cv2.GC_INIT_WITH_MASK,
     )
     fg = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
+    if bx is None and prior is not None and fg.sum() > 2 * prior.sum():
+        # GrabCut ran into the plate or the table (their colours overlap the food's): keep the
+        # cut within the extent the tap's prior gave the food
+        fg &= prior
     fg = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
     m = _component_at(fg, *px)
     if m is None or m.sum() < min_area_px:
         return None
     return m
+
+
+def split_between_taps(rgb: np.ndarray, mask: np.ndarray, points: Sequence[Point]) -> list[np.ndarray]:
+    """A mask holding the taps of several items, split between them: each pixel goes to the tap
+    its colour region grows from (OpenCV's watershed on the rgb, seeded by a small disc at each
+    tap and by everything outside the mask as background). One (H, W) bool mask per point, in
+    order; together they cover the mask's pixels that the watershed reaches."""
+    h, w = mask.shape
+    markers = np.where(mask, 0, 1).astype(np.int32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    r = max(2, int(0.2 * np.sqrt(mask.sum() / max(len(points), 1) / np.pi)))
+    for k, (x, y) in enumerate(points):
+        markers[((xx - int(x)) ** 2 + (yy - int(y)) ** 2 <= r * r) & mask] = 2 + k
+    cv2.watershed(np.ascontiguousarray(rgb[..., ::-1]), markers)
+    return [(markers == 2 + k) & mask for k in range(len(points))]
 
 
 # ---------------------------------------------------------------------------- assignment
@@ -229,9 +254,9 @@ def _box_iou(a: Box, b: Box) -> float:
     return inter / union if union > 0 else 0.0
 
 
-def _mask_box(mask: np.ndarray) -> Box:
-    ys, xs = np.nonzero(mask)
-    return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
+def _holds(mask: np.ndarray, point: Point) -> bool:
+    x, y = int(point[0]), int(point[1])
+    return 0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and bool(mask[y, x])
 
 
 def _recapture(item: NamedItem, why: str) -> str:
@@ -284,12 +309,25 @@ def assign_named_items(
             m = m & ~d.mask
         if m.sum() < 50:
             return False
-        det = Detection(label=item.label or GENERIC_FOOD, score=float("nan"), box=_mask_box(m), mask=m)
+        det = Detection(label=item.label or GENERIC_FOOD, score=float("nan"), box=mask_box(m), mask=m)
         result[item.index] = Assigned(item, det, None, source, float("nan"))
         return True
 
-    # 1-2: prompts
+    # 1-2: prompts; an instance holding several items' taps is split between them first
+    if rgb is not None:
+        items = list(items)
+        for k, d in enumerate(items):
+            tapped = [it for it in named if it.point is not None and _holds(d.mask, it.point)]
+            if len(tapped) > 1:
+                parts = split_between_taps(rgb, d.mask, [it.point for it in tapped])
+                for it, part in zip(tapped, parts):
+                    if part.sum() >= 50:
+                        split = Detection(label=d.label, score=d.score, box=mask_box(part), mask=part)
+                        result[it.index] = Assigned(it, split, k, "point", 1.0)
+                taken.add(k)
     for item in named:
+        if item.index in result:
+            continue
         if item.point is None and item.box is None:
             continue
         if item.point is not None and shape is not None:

@@ -109,3 +109,22 @@ def test_two_unnamed_foods_are_not_guessed_apart():
         [named[0], NamedItem(1, None, "peas", point=(210, 130))], items, None, img, known_labels={"rice"}
     )
     assert [(x.item.index, x.detection_index, x.source) for x in a.assigned] == [(0, 0, "class"), (1, 1, "point")]
+
+
+def test_one_instance_holding_two_taps_is_split_between_them():
+    """The segmenter merged two touching foods into one instance; each tapped item gets its own."""
+    rng = np.random.default_rng(3)
+    h, w = 240, 320
+    img = np.clip(np.full((h, w, 3), 110.0) + rng.normal(0, 4, (h, w, 3)), 0, 255)
+    img[disc(h, w, 160, 120, 110)] = (230, 230, 225)
+    left, right = disc(h, w, 135, 120, 30), disc(h, w, 190, 120, 30) & ~disc(h, w, 135, 120, 30)
+    img[left], img[right] = (200, 40, 30), (60, 160, 50)
+    img = np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+    merged = det(GENERIC_FOOD, 0.9, left | right)
+    named = [NamedItem(0, None, "tomato", point=(125, 118)), NamedItem(1, None, "kiwi", point=(200, 122))]
+    a = assign_named_items(named, [merged], None, img)
+    got = {x.item.index: x for x in a.assigned}
+    assert set(got) == {0, 1} and not a.unassigned
+    assert iou(got[0].detection.mask, left) > 0.9
+    assert iou(got[1].detection.mask, right) > 0.9
+    assert not (got[0].detection.mask & got[1].detection.mask).any()
