@@ -36,6 +36,7 @@ from fastapi.testclient import TestClient
 from tqdm import tqdm
 
 from bench.machine import describe
+from bench.results_doc import records
 from client_sim.client import post_capture
 from client_sim.evaluate import _iou
 from client_sim.meals import make_meal
@@ -282,6 +283,7 @@ def report(name: str, res: dict) -> list[str]:
     return lines
 
 
+@records("intake")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meals", type=int, default=30)
