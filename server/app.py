@@ -32,6 +32,7 @@ from server.pipeline.run import run_pipeline
 from server.processing import Processor
 from server.schemas import ErrorBody
 from server.settings import Settings
+from server.ui import mount as mount_ui
 
 log = logging.getLogger(__name__)
 
@@ -248,6 +249,7 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
     app.include_router(corrections.router)
     app.include_router(meals.router)
     app.include_router(exports.router)
+    mount_ui(app)  # the researchers' pages at /ui/ (not in the OpenAPI document)
     _document_body_errors(app)
     return app
 

@@ -3,7 +3,9 @@
     FOODVOL_DATA_DIR       where the embedded default keeps its SQLite file and blobs (./var)
     FOODVOL_DATABASE_URL   SQLAlchemy URL; unset = SQLite in the data dir
     FOODVOL_MODEL_PATH     the ONNX segmenter (models/foodseg.onnx)
-    FOODVOL_STUDY_TIMEZONE the time zone of the days in /v1/intake (UTC)
+    FOODVOL_STUDY_TIMEZONE the time zone of the days in /v1/intake and of the times in /ui/ (UTC)
+    FOODVOL_UI_SECRET      the key that signs /ui/ session cookies; unset = a random key kept in
+                           the data dir (ui-secret.key), made on first use
 
 Limits and thresholds below can be set the same way, e.g. FOODVOL_MAX_BODY_BYTES.
 """
@@ -52,6 +54,11 @@ class Settings(BaseSettings):
     # The time zone whose calendar days /v1/intake counts meals in (an IANA name; a request's
     # tz parameter overrides it): a study's participants usually share one.
     study_timezone: str = "UTC"
+
+    # The researchers' web page (/ui/): the key its session cookies are signed with (servers
+    # behind one load balancer need the same), and how long a sign-in lasts.
+    ui_secret: str | None = Field(default=None, min_length=32)
+    ui_session_hours: float = Field(default=8.0, gt=0, le=24 * 30)
 
     @property
     def limits(self) -> Limits:

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("core", "server", "nutrient_db", "client_sim", "models")
 EVERYTHING = ("core", "server", "nutrient_db", "client_sim", "models")
 # What wires the parts together: nothing below it may import it.
-WIRING = ("server.api", "server.app", "server.cli", "server.stereo_cli", "server.migrations")
+WIRING = ("server.api", "server.ui", "server.app", "server.cli", "server.stereo_cli", "server.migrations")
 # Module prefix -> (the project modules it may import, those of them it may not); the longest
 # matching prefix rules. The server's domain modules (ingest, processing, results, ...) are
 # "server" less its wiring.
@@ -22,7 +22,12 @@ RULES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "client_sim": (("core", "client_sim", "server.pipeline"), ()),
     "models": (("core", "models", "client_sim", "server.pipeline"), ()),
     "server": (("core", "server"), WIRING),
-    "server.api": (("core", "server"), ("server.app", "server.cli", "server.stereo_cli", "server.migrations")),
+    "server.api": (
+        ("core", "server"),
+        ("server.ui", "server.app", "server.cli", "server.stereo_cli", "server.migrations"),
+    ),
+    # The researchers' pages call the API's handlers for pictures and exports.
+    "server.ui": (("core", "server"), ("server.app", "server.cli", "server.stereo_cli", "server.migrations")),
     "server.app": (("core", "server", "nutrient_db"), ("server.cli", "server.stereo_cli", "server.migrations")),
     "server.migrations": (("core", "server.db", "server.settings", "nutrient_db.models"), ()),
     "server.stereo_cli": (("core", "server.pipeline"), ()),
@@ -93,3 +98,5 @@ def test_the_rules_catch_an_import_the_wrong_way(tmp_path):
     assert _allows(_rule("server.cli"), "client_sim.run")
     assert not _allows(_rule("server.processing"), "server.api.deps")  # the domain may not reach the routers
     assert _allows(_rule("server.api.meals"), "server.meals")
+    assert not _allows(_rule("server.api.captures"), "server.ui.routes")  # the API does not know its pages
+    assert _allows(_rule("server.ui.routes"), "server.api.captures")
