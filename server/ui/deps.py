@@ -32,9 +32,9 @@ class SignInRequired(Exception):
 
 
 async def sign_in_redirect(request: Request, exc: SignInRequired) -> RedirectResponse:
-    response = RedirectResponse(f"/ui/signin?next={quote(exc.next_path, safe='/')}", status_code=303)
-    response.delete_cookie(COOKIE, path="/ui")
-    return response
+    # The cookie is left alone: a cross-site request arrives without it, and must not be able
+    # to sign the researcher out either.
+    return RedirectResponse(f"/ui/signin?next={quote(exc.next_path, safe='/')}", status_code=303)
 
 
 def get_signer(request: Request) -> SessionSigner:

@@ -55,5 +55,9 @@ def depth_picture(png16_mm: bytes) -> bytes:
     font = cv2.FONT_HERSHEY_SIMPLEX
     cv2.putText(bar, f"{near:.0f} mm", (4, 17), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(bar, f"{far:.0f} mm", (width - 76, 17), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(bar, "near            depth along the camera axis            far", (80, 31), font, 0.35, (0, 0, 0), 1)
+    cv2.putText(bar, "near", (80, 31), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(bar, "far", (width - 100, 31), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    label = "depth along the camera axis"
+    (w, _), _ = cv2.getTextSize(label, font, 0.35, 1)
+    cv2.putText(bar, label, ((width - w) // 2, 31), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
     return cv2.imencode(".png", np.vstack([big, bar]))[1].tobytes()
