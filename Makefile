@@ -26,7 +26,7 @@ demo: install
 	$(BIN)/foodvol demo
 
 test: install-dev
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 clean:
 	rm -rf $(VENV) var

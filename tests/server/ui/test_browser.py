@@ -20,6 +20,9 @@ from selenium.webdriver.support.ui import WebDriverWait
 from tests.server.ui.live import free_port
 
 WAIT_S = 20
+# One live server and one browser for the whole module: under `pytest -n 2 --dist loadgroup`
+# (make test) its tests stay on one worker instead of each worker starting its own.
+pytestmark = pytest.mark.xdist_group("ui-browser")
 
 
 def wait_for(driver, condition, what: str):
@@ -41,11 +44,15 @@ def sign_in(driver, server, token: str, path: str = "/ui/captures") -> None:
     wait_for(driver, lambda d: "/ui/signin" not in d.current_url, "leaving the sign-in page")
 
 
-def images_loaded(driver, selector: str) -> bool:
+def images_loaded(driver, selector: str, in_view: bool = False) -> bool:
+    """Every image of `selector` has loaded (in_view: those in the window; lazy ones below
+    it load only when scrolled to)."""
     return driver.execute_script(
-        "const els = document.querySelectorAll(arguments[0]);"
-        "return els.length > 0 && [...els].every(i => i.complete && i.naturalWidth > 0);",
+        "let els = [...document.querySelectorAll(arguments[0])];"
+        "if (arguments[1]) els = els.filter(i => i.getBoundingClientRect().top < window.innerHeight);"
+        "return els.length > 0 && els.every(i => i.complete && i.naturalWidth > 0);",
         selector,
+        in_view,
     )
 
 
@@ -71,6 +78,8 @@ def shoot(driver, shots, name: str, max_height: int = 2000) -> None:
     driver.set_window_size(width, min(max(page_height + 140, height), max_height))
     path = shots / f"{name}.png"
     try:
+        if css(driver, "main img"):
+            wait_for(driver, lambda d: images_loaded(d, "main img", in_view=True), "the pictures in view")
         driver.save_screenshot(str(path))
     finally:
         driver.set_window_size(width, height)
@@ -121,7 +130,7 @@ def test_captures_newest_first_with_attention_first_and_filters(live, chrome, sh
     assert failed.find_element(By.CSS_SELECTOR, ".flag-failed").text.startswith(
         "failed: the depth map has no valid pixel"
     )
-    assert images_loaded(chrome, "#captures img")
+    wait_for(chrome, lambda d: images_loaded(d, "#captures img"), "the thumbnails")
     assert_every_control_labelled(chrome)
     shoot(chrome, shots, "captures")
 
