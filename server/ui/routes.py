@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import secrets
 from datetime import date, datetime, time, timedelta
+from pathlib import Path
 from typing import Annotated
 from urllib.parse import urlencode
 
@@ -17,7 +18,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.templating import Jinja2Templates
 from pydantic import ValidationError
 
-from core.errors import FoodvolError, Forbidden, InvalidInput, NotFound, Unauthorized
+from core.errors import Conflict, FoodvolError, Forbidden, InvalidInput, NotFound, NotImplementedYet, Unauthorized
 from server.api import captures as captures_api
 from server.api import exports as exports_api
 from server.api import results as results_api
@@ -39,7 +40,7 @@ from server.ui.session import COOKIE, SIGNIN_COOKIE
 from server.views import capture_out
 
 router = APIRouter(prefix="/ui", include_in_schema=False)
-templates = Jinja2Templates(directory=str(__import__("pathlib").Path(__file__).parent / "templates"))
+templates = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 templates.env.filters.update(quantity=fmt.quantity, number=fmt.number, iso=fmt.iso)
 
 CORRECTION_KINDS = {
@@ -359,9 +360,9 @@ def _correction(kind: str, item_id: str, food: str | None, volume_ml, mass_g, re
         if not food or ":" not in food:
             raise InvalidInput("pick the food: search the nutrient table and choose one of the foods found")
         source, _, value = food.partition(":")
-        if source == "fdc":
+        if source == "fdc" and value.isdigit():
             body["fdc_id"] = int(value)
-        elif source == "ndb":
+        elif source == "ndb" and value:
             body["ndb_number"] = value
         else:
             raise InvalidInput("pick the food from the list of foods found")
@@ -397,13 +398,13 @@ def correct(
 ):
     check_csrf(user, csrf)
     form = {"kind": kind, "food": food, "volume_ml": volume_ml, "mass_g": mass_g, "reason": reason}
+    capture = _readable(session, user, capture_pk)
     try:
         body = _correction(kind, item_id, food, volume_ml, mass_g, reason)
-        capture = _readable(session, user, capture_pk)
         event = post_correction(session, foods, user.principal, capture, body)
-    except (InvalidInput, NotFound) as exc:
-        if isinstance(exc, NotFound) and "capture" in exc.message:
-            raise
+    except (InvalidInput, Conflict, NotImplementedYet) as exc:
+        # The form again, with what was typed and why it was not saved.
+        session.rollback()
         return _correct_page(
             request, user, session, foods, capture_pk, item_id, q=q, form=form, error=exc.message, status_code=422
         )

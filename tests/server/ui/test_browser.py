@@ -13,6 +13,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import httpx
 import pytest
+from selenium.webdriver.common.action_chains import ActionChains
 from selenium.webdriver.common.by import By
 from selenium.webdriver.common.keys import Keys
 from selenium.webdriver.support.ui import WebDriverWait
@@ -133,6 +134,12 @@ def test_captures_newest_first_with_attention_first_and_filters(live, chrome, sh
     wait_for(chrome, lambda d: images_loaded(d, "#captures img"), "the thumbnails")
     assert_every_control_labelled(chrome)
     shoot(chrome, shots, "captures")
+
+    # Keyboard: the first Tab reaches the skip link, Enter moves the focus to the content.
+    ActionChains(chrome).send_keys(Keys.TAB).perform()
+    assert chrome.switch_to.active_element.text == "Skip to content"
+    chrome.switch_to.active_element.send_keys(Keys.ENTER)
+    assert chrome.switch_to.active_element.get_attribute("id") == "main"
 
     participant = chrome.find_element(By.ID, "f-participant")
     participant.send_keys("ben")
