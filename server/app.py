@@ -26,7 +26,7 @@ from core.threads import limit_numeric_threads
 from nutrient_db.bundle import ensure_loaded
 from nutrient_db.repository import FoodRepository
 from server.api import bowls, captures, corrections, exports, foods, health, meals, results
-from server.blobs import BlobStore
+from server.blobs import BlobStore, LocalBlobStore
 from server.db.session import make_engine, make_session_factory, migrate
 from server.pipeline.run import run_pipeline
 from server.processing import Processor
@@ -196,6 +196,31 @@ def _load_food_repository(engine, session_factory):
     return FoodRepository(session_factory)
 
 
+def make_blob_store(settings: Settings) -> BlobStore:
+    """The configured blob store: the local one in the data dir, or an S3-compatible bucket."""
+    if settings.blob_backend == "s3":
+        from server.s3blobs import S3BlobStore
+
+        return S3BlobStore(
+            settings.s3_bucket,
+            prefix=settings.s3_prefix,
+            endpoint_url=settings.s3_endpoint_url,
+            region=settings.s3_region,
+            access_key_id=settings.s3_access_key_id,
+            secret_access_key=settings.s3_secret_access_key,
+        )
+    return LocalBlobStore(settings.blob_dir)
+
+
+def make_queue(settings: Settings):
+    """The PostgreSQL job queue when FOODVOL_JOB_QUEUE is on, else None (in-process processing)."""
+    if not settings.job_queue:
+        return None
+    from server.queue import CaptureQueue
+
+    return CaptureQueue.from_settings(settings)
+
+
 def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
     settings = settings or Settings()
 
@@ -206,7 +231,7 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
         engine = make_engine(settings.resolved_database_url())
         migrate(engine)
         session_factory = make_session_factory(engine)
-        blobs = BlobStore(settings.blob_dir)
+        blobs = make_blob_store(settings)
         segmenter, segmenter_error = _load_segmenter(settings)
         food_repository = _load_food_repository(engine, session_factory)
         fn = pipeline or functools.partial(run_pipeline, segmenter=segmenter, foods=food_repository)
@@ -214,6 +239,7 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
         app.state.engine = engine
         app.state.session_factory = session_factory
         app.state.blobs = blobs
+        app.state.queue = make_queue(settings)
         app.state.segmenter = segmenter
         app.state.segmenter_error = segmenter_error
         app.state.food_repository = food_repository

@@ -1,8 +1,14 @@
-"""Content-addressed blob store: bytes live at <root>/ab/cd/<sha256>, named by their SHA-256.
+"""Content-addressed blob stores: bytes are named by their SHA-256, behind one interface.
 
-Writes go to a temporary file, are fsynced and renamed into place, so a blob is either whole
-or absent; writing the same bytes twice is harmless (concurrent identical uploads share one
-file). Reads verify the hash, so silent corruption is an error, never a wrong measurement.
+    BlobStore       the interface: put(bytes) -> sha256, get(sha256) -> verified bytes, and
+                    listing/deleting for the orphan sweep (server/blob_gc.py)
+    LocalBlobStore  the default: <root>/ab/cd/<sha256>; writes go to a temporary file, are
+                    fsynced and renamed into place, so a blob is whole or absent
+    S3BlobStore     an S3-compatible bucket (server/s3blobs.py)
+
+Writing the same bytes twice is harmless (concurrent identical uploads share one blob) and
+refreshes the blob's time, so the sweep never takes a blob an upload in flight relies on.
+Reads verify the hash, so silent corruption is an error, never a wrong measurement.
 
 JPEG and PNG metadata (EXIF with its GPS position, XMP, comments, text chunks) is removed
 before storing: a photo of a meal must not carry where it was taken.
@@ -14,6 +20,9 @@ import hashlib
 import os
 import struct
 import tempfile
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 
 from core.errors import BlobCorrupt, DecodeError
@@ -30,21 +39,59 @@ def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-class BlobStore:
+def check_digest(sha256: str) -> str:
+    if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):
+        raise ValueError(f"not a SHA-256 hex digest: {sha256!r}")
+    return sha256
+
+
+class BlobStore(ABC):
+    """Where capture parts and result artefacts live, named by their SHA-256."""
+
+    @abstractmethod
+    def put(self, data: bytes) -> str:
+        """Store bytes whole (never a partial blob visible); return their SHA-256 (hex)."""
+
+    @abstractmethod
+    def get(self, sha256: str) -> bytes:
+        """The bytes stored under sha256, verified; BlobCorrupt if missing or altered."""
+
+    @abstractmethod
+    def modified_at(self, sha256: str) -> datetime | None:
+        """When the blob was last written (None: absent)."""
+
+    @abstractmethod
+    def iter_blobs(self) -> Iterator[tuple[str, datetime]]:
+        """Every stored blob: (sha256, last written)."""
+
+    @abstractmethod
+    def delete(self, sha256: str) -> None:
+        """Remove a blob (the orphan sweep only)."""
+
+
+def verified(sha256: str, data: bytes, where: str) -> bytes:
+    actual = sha256_hex(data)
+    if actual != sha256:
+        raise BlobCorrupt(
+            f"blob {sha256} in {where} is corrupt (its content hashes to {actual}): restore it from a backup"
+        )
+    return data
+
+
+class LocalBlobStore(BlobStore):
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
 
     def path(self, sha256: str) -> Path:
-        if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):
-            raise ValueError(f"not a SHA-256 hex digest: {sha256!r}")
+        check_digest(sha256)
         return self.root / sha256[:2] / sha256[2:4] / sha256
 
     def put(self, data: bytes) -> str:
-        """Store bytes; return their SHA-256 (hex)."""
         digest = sha256_hex(data)
         target = self.path(digest)
         if target.exists() and target.stat().st_size == len(data):
+            os.utime(target)  # a fresh time: the orphan sweep's grace covers this upload too
             return digest
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-")
@@ -61,17 +108,31 @@ class BlobStore:
         return digest
 
     def get(self, sha256: str) -> bytes:
-        """The bytes stored under sha256, verified; BlobCorrupt if missing or altered."""
         try:
             data = self.path(sha256).read_bytes()
         except FileNotFoundError:
             raise BlobCorrupt(
                 f"blob {sha256} is missing from the blob store at {self.root}: restore the data directory from a backup"
             ) from None
-        actual = sha256_hex(data)
-        if actual != sha256:
-            raise BlobCorrupt(f"blob {sha256} is corrupt (its content hashes to {actual}): restore it from a backup")
-        return data
+        return verified(sha256, data, f"the blob store at {self.root}")
+
+    def modified_at(self, sha256: str) -> datetime | None:
+        try:
+            return datetime.fromtimestamp(self.path(sha256).stat().st_mtime, UTC)
+        except FileNotFoundError:
+            return None
+
+    def iter_blobs(self) -> Iterator[tuple[str, datetime]]:
+        for path in self.root.glob("??/??/*"):
+            if path.name.startswith(".tmp-") or len(path.name) != 64:
+                continue
+            try:
+                yield path.name, datetime.fromtimestamp(path.stat().st_mtime, UTC)
+            except FileNotFoundError:
+                continue
+
+    def delete(self, sha256: str) -> None:
+        self.path(sha256).unlink(missing_ok=True)
 
 
 def strip_metadata(data: bytes) -> bytes:

@@ -2,7 +2,9 @@
 
     foodvol serve [--host 127.0.0.1] [--port 8000]
     foodvol token create --role device|researcher|admin [--study ID] [--device ID]
-    foodvol worker [--once]
+    foodvol worker [--once] [--concurrency N]
+    foodvol migrate
+    foodvol blobs gc [--grace-s S] [--dry-run]
     foodvol demo [--n 20] [--data-dir var/demo]
 
 and the subcommands that client_sim/, nutrient_db/ and models/ register.
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
 import socket
 import sys
@@ -38,6 +41,18 @@ def cmd_serve(args) -> int:
 
     from server.app import create_app
 
+    if args.workers > 1:  # each process builds its app from the environment
+        if args.data_dir:
+            os.environ["FOODVOL_DATA_DIR"] = args.data_dir
+        uvicorn.run(
+            "server.app:create_app",
+            factory=True,
+            host=args.host,
+            port=args.port,
+            log_level=args.log_level,
+            workers=args.workers,
+        )
+        return 0
     uvicorn.run(create_app(_settings(args)), host=args.host, port=args.port, log_level=args.log_level)
     return 0
 
@@ -64,12 +79,22 @@ def cmd_token_create(args) -> int:
 
 
 def cmd_worker(args) -> int:
-    """Process queued captures (for FOODVOL_PROCESS_INLINE=false) until interrupted."""
+    """Process queued captures until interrupted: the PostgreSQL job queue's worker when
+    FOODVOL_JOB_QUEUE is on, else a poll of the captures table (FOODVOL_PROCESS_INLINE=false)."""
     import asyncio
 
     from server.app import create_app
 
-    app = create_app(_settings(args))
+    settings = _settings(args)
+    app = create_app(settings)
+    if settings.job_queue:
+
+        async def work() -> int:
+            async with app.router.lifespan_context(app):
+                await app.state.queue.work(app.state.processor, concurrency=args.concurrency, once=args.once)
+            return 0
+
+        return asyncio.run(work())
 
     async def run() -> int:
         async with app.router.lifespan_context(app):
@@ -87,6 +112,43 @@ def cmd_worker(args) -> int:
         return asyncio.run(run())
     except KeyboardInterrupt:
         return 0
+
+
+def cmd_migrate(args) -> int:
+    """Bring the database to the newest schema and load the bundled nutrient table (the compose
+    stack's one-shot service, so API and worker replicas start on a ready database)."""
+    from nutrient_db.bundle import ensure_loaded
+    from server.db.session import make_engine, migrate
+
+    settings = _settings(args)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(settings.resolved_database_url())
+    try:
+        migrate(engine)
+        ensure_loaded(engine)
+    finally:
+        engine.dispose()
+    print("database is at the newest revision")
+    return 0
+
+
+def cmd_blobs_gc(args) -> int:
+    from server.app import make_blob_store
+    from server.blob_gc import sweep_orphans
+    from server.db.session import make_engine, make_session_factory
+
+    settings = _settings(args)
+    engine = make_engine(settings.resolved_database_url())
+    try:
+        grace = settings.blob_gc_grace_s if args.grace_s is None else args.grace_s
+        report = sweep_orphans(make_session_factory(engine), make_blob_store(settings), grace, dry_run=args.dry_run)
+    finally:
+        engine.dispose()
+    print(
+        f"{report.scanned} blobs, {report.referenced} referenced, {report.young} too young to judge, "
+        f"{report.deleted} orphans {'found' if args.dry_run else 'deleted'}"
+    )
+    return 0
 
 
 class _ServerThread:
@@ -224,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--data-dir", help="overrides FOODVOL_DATA_DIR")
     serve.add_argument("--log-level", default="info")
+    serve.add_argument(
+        "--workers", type=int, default=1, help="uvicorn worker processes (settings from the environment)"
+    )
     serve.set_defaults(func=cmd_serve)
 
     token = sub.add_parser("token", help="bearer tokens")
@@ -241,7 +306,22 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--data-dir", help="overrides FOODVOL_DATA_DIR")
     worker.add_argument("--poll-s", type=float, default=1.0, help="seconds between polls when idle")
     worker.add_argument("--once", action="store_true", help="process what is queued now, then exit")
+    worker.add_argument(
+        "--concurrency", type=int, default=1, help="jobs one worker process runs at once (job queue only)"
+    )
     worker.set_defaults(func=cmd_worker)
+
+    mig = sub.add_parser("migrate", help="bring the database to the newest schema, load the nutrient table, exit")
+    mig.add_argument("--data-dir", help="overrides FOODVOL_DATA_DIR")
+    mig.set_defaults(func=cmd_migrate)
+
+    blobs = sub.add_parser("blobs", help="the blob store")
+    blobs_sub = blobs.add_subparsers(dest="blobs_command", required=True)
+    gc = blobs_sub.add_parser("gc", help="delete blobs no capture or result references (uploads that never committed)")
+    gc.add_argument("--grace-s", type=float, help="leave blobs younger than this (default FOODVOL_BLOB_GC_GRACE_S)")
+    gc.add_argument("--dry-run", action="store_true", help="only count them")
+    gc.add_argument("--data-dir", help="overrides FOODVOL_DATA_DIR")
+    gc.set_defaults(func=cmd_blobs_gc)
 
     api_doc = sub.add_parser("api-doc", help="rewrite the generated reference of docs/API.md from /openapi.json")
     api_doc.add_argument("--path", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "API.md")

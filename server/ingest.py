@@ -16,6 +16,7 @@ import hashlib
 import json
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
@@ -80,6 +81,11 @@ def request_fingerprint(doc: dict, parts: dict[str, bytes]) -> str:
     return h.hexdigest()
 
 
+# Called with the session and the new capture's id after its rows are flushed and before the
+# commit: work that must commit with the capture or not at all (its job in the queue).
+Enqueue = Callable[[Session, str], object]
+
+
 @dataclass(frozen=True)
 class IngestOutcome:
     """capture_pk : the stored capture; replayed : it was stored by an earlier request;
@@ -99,8 +105,13 @@ def ingest_capture(
     parts: dict[str, bytes],
     idempotency_key: str | None,
     limits: Limits,
+    enqueue: Enqueue | None = None,
 ) -> IngestOutcome:
     """Validate a capture completely, then store it (row + blobs) in one commit.
+
+    The blobs are written first (content-addressed, each whole or absent), then the rows and,
+    with enqueue, the capture's job commit in one transaction: a crash before the commit leaves
+    at most unreferenced blobs, which the orphan sweep removes (server/blob_gc.py).
 
     A retry (same device_id and capture_id, same bytes) returns the stored capture; the same
     key with different bytes is IdempotencyConflict. Nothing is stored for a rejected request.
@@ -155,6 +166,9 @@ def ingest_capture(
         )
     session.add(capture)
     try:
+        if enqueue is not None:
+            session.flush()
+            enqueue(session, capture.id)
         session.commit()
     except IntegrityError:
         # A concurrent identical post won the race on (device_id, capture_id).
@@ -201,20 +215,23 @@ def submit_capture(
     upload: CaptureUpload,
     limits: Limits,
     process_inline: bool,
+    enqueue: Enqueue | None = None,
 ) -> Answer:
     """Ingest, process in process if the server does (the decoded inputs go straight to the
-    pipeline), and answer; the first answer is stored with the capture for its retries."""
+    pipeline), and answer; the first answer is stored with the capture for its retries.
+    enqueue : the job queue's defer (server/queue.py): the capture is left to a worker (202)."""
     with session_factory() as session:
         outcome = ingest_capture(
-            session, blobs, principal, upload.metadata_raw, upload.parts, upload.idempotency_key, limits
+            session, blobs, principal, upload.metadata_raw, upload.parts, upload.idempotency_key, limits, enqueue
         )
+    process_inline = process_inline and enqueue is None
     if not outcome.replayed and process_inline:
         processor.process(outcome.capture_pk, inputs=outcome.inputs, decode_ms=outcome.decode_ms)
     with session_factory() as session:
         capture = session.get(Capture, outcome.capture_pk)
         if outcome.replayed and capture.first_response_json is not None:
             return Answer(capture.first_response_status, capture.first_response_json, capture.id, True)
-        status = 201 if capture.status in ("done", "failed") else 202
+        status = 202 if enqueue is not None else 201 if capture.status in ("done", "failed") else 202
         body = CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json")
         if not outcome.replayed:
             capture.first_response_json, capture.first_response_status = body, status

@@ -4,6 +4,9 @@
     FOODVOL_DATABASE_URL   SQLAlchemy URL; unset = SQLite in the data dir
     FOODVOL_MODEL_PATH     the ONNX segmenter (models/foodseg.onnx)
     FOODVOL_STUDY_TIMEZONE the time zone of the days in /v1/intake (UTC)
+    FOODVOL_JOB_QUEUE      true: captures are processed by `foodvol worker` processes through the
+                           PostgreSQL job queue (server/queue.py); needs a PostgreSQL URL
+    FOODVOL_BLOB_BACKEND   local (the data dir) or s3 (FOODVOL_S3_BUCKET, FOODVOL_S3_ENDPOINT_URL, ...)
 
 Limits and thresholds below can be set the same way, e.g. FOODVOL_MAX_BODY_BYTES.
 """
@@ -11,8 +14,9 @@ Limits and thresholds below can be set the same way, e.g. FOODVOL_MAX_BODY_BYTES
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from core.metadata import ITEMS_CEILING
@@ -52,6 +56,42 @@ class Settings(BaseSettings):
     # The time zone whose calendar days /v1/intake counts meals in (an IANA name; a request's
     # tz parameter overrides it): a study's participants usually share one.
     study_timezone: str = "UTC"
+
+    # The PostgreSQL job queue (docs/SCALE.md). On: POST /v1/captures and reprocess answer 202
+    # and defer a job in the capture's own transaction; workers run it (`foodvol worker`).
+    job_queue: bool = False
+    # Tries of one capture, counting runs a dead worker left, before it ends `failed`.
+    job_max_attempts: int = Field(default=5, ge=1, le=100)
+    # Back-off before try k+1: retry_base_s * 2**(k-1), at most retry_max_s.
+    job_retry_base_s: float = Field(default=2.0, ge=0.0)
+    job_retry_max_s: float = Field(default=300.0, ge=0.0)
+    # Workers beat every heartbeat_s; one silent for stalled_s is dead and its jobs are retried.
+    worker_heartbeat_s: float = Field(default=5.0, gt=0.0)
+    worker_stalled_s: float = Field(default=30.0, gt=0.0)
+    # How often each worker looks for the jobs of dead workers.
+    worker_recovery_s: float = Field(default=10.0, gt=0.0)
+
+    # Blob storage: the local content-addressed store in data_dir, or an S3-compatible bucket.
+    blob_backend: Literal["local", "s3"] = "local"
+    s3_bucket: str | None = None
+    s3_prefix: str = "blobs/"
+    # None: AWS itself; MinIO or another S3-compatible store: its URL.
+    s3_endpoint_url: str | None = None
+    s3_region: str = "us-east-1"
+    # None: boto3's own credential chain (instance role, ~/.aws).
+    s3_access_key_id: str | None = None
+    s3_secret_access_key: str | None = None
+    # An unreferenced blob younger than this may belong to an upload still in flight: the
+    # orphan sweep (`foodvol blobs gc`) leaves it.
+    blob_gc_grace_s: float = Field(default=3600.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Settings:
+        if self.job_queue and not (self.database_url or "").startswith("postgresql"):
+            raise ValueError("FOODVOL_JOB_QUEUE=true needs FOODVOL_DATABASE_URL to be a PostgreSQL URL")
+        if self.blob_backend == "s3" and not self.s3_bucket:
+            raise ValueError("FOODVOL_BLOB_BACKEND=s3 needs FOODVOL_S3_BUCKET")
+        return self
 
     @property
     def limits(self) -> Limits:

@@ -16,6 +16,7 @@ from server.api.deps import (
     BlobsDep,
     PrincipalDep,
     ProcessorDep,
+    QueueDep,
     ResearcherDep,
     SessionDep,
     SessionFactoryDep,
@@ -62,10 +63,20 @@ async def create_capture(
     principal: PrincipalDep,
     processor: ProcessorDep,
     settings: SettingsDep,
+    queue: QueueDep,
 ):
-    """Store a capture (metadata + images) and, on the embedded default, measure it before answering."""
+    """Store a capture (metadata + images) and, on the embedded default, measure it before answering;
+    with a job queue (FOODVOL_JOB_QUEUE) it is stored with its job and answered 202."""
     answer = await run_in_threadpool(
-        submit_capture, session_factory, blobs, processor, principal, upload, settings.limits, settings.process_inline
+        submit_capture,
+        session_factory,
+        blobs,
+        processor,
+        principal,
+        upload,
+        settings.limits,
+        settings.process_inline,
+        queue.defer if queue is not None else None,
     )
     headers = {"Location": f"/v1/captures/{answer.capture_pk}"}
     if answer.replayed:
@@ -87,10 +98,19 @@ def list_result_versions(id: str, session: SessionDep, principal: PrincipalDep):
     return [version_out(r) for r in rows]
 
 
-@router.post("/{id}/reprocess", response_model=CaptureOut, responses=errors(401, 403, 404, 409))
-def reprocess_capture(id: str, session: SessionDep, principal: ResearcherDep, processor: ProcessorDep):
-    """Run the pipeline again; the new result becomes a new version, the old ones are kept."""
+@router.post(
+    "/{id}/reprocess",
+    response_model=CaptureOut,
+    responses={202: {"model": CaptureOut, "description": "queued for a worker"}, **errors(401, 403, 404, 409)},
+)
+def reprocess_capture(id: str, session: SessionDep, principal: ResearcherDep, processor: ProcessorDep, queue: QueueDep):
+    """Run the pipeline again; the new result becomes a new version, the old ones are kept. With a
+    job queue the run is left to a worker (202)."""
     capture = _readable_capture(session, principal, id)
+    if queue is not None:
+        queue.reprocess(session, capture)
+        body = CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json")
+        return JSONResponse(body, status_code=202)
     processor.process(capture.id)
     session.expire_all()
     return capture_out(session.get(Capture, capture.id))

@@ -5,7 +5,7 @@ swap any of them with `app.dependency_overrides`.
     SessionFactoryDep  the session factory, for work that opens its own sessions
     PrincipalDep    the authenticated caller (role, study_id, device_id); 401 without a token
     require_role()  a dependency that also checks the role (403 otherwise)
-    SettingsDep, BlobsDep, ProcessorDep, FoodRepositoryDep: the shared resources of the lifespan
+    SettingsDep, BlobsDep, ProcessorDep, FoodRepositoryDep, QueueDep: the shared resources of the lifespan
 """
 
 from __future__ import annotations
@@ -47,6 +47,11 @@ def get_processor(request: Request) -> Processor:
     return request.app.state.processor
 
 
+def get_queue(request: Request) -> Any:
+    """The job queue (server.queue.CaptureQueue), or None: processing in process."""
+    return request.app.state.queue
+
+
 def get_food_repository(request: Request) -> Any:
     return request.app.state.food_repository
 
@@ -57,6 +62,7 @@ SessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_session_factory
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
 ProcessorDep = Annotated[Processor, Depends(get_processor)]
 FoodRepositoryDep = Annotated[Any, Depends(get_food_repository)]
+QueueDep = Annotated[Any, Depends(get_queue)]
 
 
 def get_principal(

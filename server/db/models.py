@@ -63,6 +63,7 @@ class Capture(Base):
         Index("ix_captures_study_sort", "study_id", "sort_at"),
         Index("ix_captures_meal", "meal_id"),
         Index("ix_captures_participant_sort", "participant_id", "sort_at"),
+        Index("ix_captures_status_received", "status", "received_at"),
     )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
@@ -157,7 +158,13 @@ class ResultArtefact(Base):
 
 class ResultItem(Base):
     __tablename__ = "result_items"
-    __table_args__ = (Index("ix_result_items_sort", "sort_at", "id"),)
+    # One per results filter, in the keyset order of /v1/results (migration 0009).
+    __table_args__ = (
+        Index("ix_result_items_sort", "sort_at", "id"),
+        Index("ix_result_items_study_sort", "study_id", "sort_at", "id"),
+        Index("ix_result_items_participant_sort", "participant_id", "sort_at", "id"),
+        Index("ix_result_items_device_sort", "device_id", "sort_at", "id"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     result_id: Mapped[int] = mapped_column(ForeignKey("results.id", ondelete="CASCADE"), index=True)

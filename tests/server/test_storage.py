@@ -11,7 +11,7 @@ from alembic import command
 from PIL import Image, PngImagePlugin
 
 from core.errors import BlobCorrupt
-from server.blobs import BlobStore, sha256_hex, strip_metadata
+from server.blobs import LocalBlobStore, sha256_hex, strip_metadata
 from server.db.session import alembic_config, make_engine, migrate
 from tests.server.conftest import database_url
 
@@ -19,7 +19,7 @@ CAPTURE_TABLES = {"api_tokens", "captures", "capture_blobs", "results", "result_
 
 
 def test_blob_round_trip_and_verification(tmp_path):
-    store = BlobStore(tmp_path)
+    store = LocalBlobStore(tmp_path)
     sha = store.put(b"hello depth")
     assert sha == sha256_hex(b"hello depth") and store.get(sha) == b"hello depth"
     assert store.put(b"hello depth") == sha  # idempotent
