@@ -28,6 +28,7 @@ from nutrient_db.repository import FoodRepository
 from server.api import bowls, captures, corrections, exports, foods, health, meals, results
 from server.blobs import BlobStore, LocalBlobStore
 from server.db.session import make_engine, make_session_factory, migrate
+from server.pipeline.result import PipelineOutput, Quality
 from server.pipeline.run import run_pipeline
 from server.processing import Processor
 from server.schemas import ErrorBody
@@ -196,6 +197,17 @@ def _load_food_repository(engine, session_factory):
     return FoodRepository(session_factory)
 
 
+def stand_in_pipeline(inputs) -> PipelineOutput:
+    """FOODVOL_TEST_STAND_IN_PIPELINE: a result that measures nothing, for tests and the bench
+    that count the queue's and the storage's own costs."""
+    return PipelineOutput(
+        items=(),
+        reference={"type": inputs.reference.type},
+        quality=Quality(valid_depth_fraction=None, stability=None, warnings=("stand-in pipeline: nothing measured",)),
+        pipeline_version="stand-in",
+    )
+
+
 def make_blob_store(settings: Settings) -> BlobStore:
     """The configured blob store: the local one in the data dir, or an S3-compatible bucket."""
     if settings.blob_backend == "s3":
@@ -235,6 +247,8 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
         segmenter, segmenter_error = _load_segmenter(settings)
         food_repository = _load_food_repository(engine, session_factory)
         fn = pipeline or functools.partial(run_pipeline, segmenter=segmenter, foods=food_repository)
+        if settings.test_stand_in_pipeline and pipeline is None:
+            fn = stand_in_pipeline
         app.state.settings = settings
         app.state.engine = engine
         app.state.session_factory = session_factory

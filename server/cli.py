@@ -91,7 +91,9 @@ def cmd_worker(args) -> int:
 
         async def work() -> int:
             async with app.router.lifespan_context(app):
-                await app.state.queue.work(app.state.processor, concurrency=args.concurrency, once=args.once)
+                await app.state.queue.work(
+                    app.state.processor, concurrency=args.concurrency, once=args.once, alive_file=args.alive_file
+                )
             return 0
 
         return asyncio.run(work())
@@ -309,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument(
         "--concurrency", type=int, default=1, help="jobs one worker process runs at once (job queue only)"
     )
+    worker.add_argument("--alive-file", type=Path, help="touched while the worker is healthy (job queue only)")
     worker.set_defaults(func=cmd_worker)
 
     mig = sub.add_parser("migrate", help="bring the database to the newest schema, load the nutrient table, exit")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 
 from procrastinate import App, BaseRetryStrategy, JobContext, PsycopgConnector, RetryDecision
 from procrastinate.jobs import Job, Status
@@ -133,11 +134,14 @@ class CaptureQueue:
 
     # -- the worker side ------------------------------------------------------------------
 
-    async def work(self, processor: Processor, *, concurrency: int = 1, once: bool = False) -> None:
+    async def work(
+        self, processor: Processor, *, concurrency: int = 1, once: bool = False, alive_file: Path | None = None
+    ) -> None:
         """Run a worker until stopped (SIGINT/SIGTERM let the jobs in hand finish), or with once
-        until the queue is empty. Beside it, a round of stalled-job recovery every recovery_s."""
+        until the queue is empty. Beside it, a round of stalled-job recovery every recovery_s;
+        alive_file is touched after each (a container health check)."""
         async with self.app.open_async():
-            recovery = asyncio.create_task(self._recover_forever(processor))
+            recovery = asyncio.create_task(self._recover_forever(processor, alive_file))
             try:
                 await self.app.run_worker_async(
                     queues=[QUEUE],
@@ -151,10 +155,12 @@ class CaptureQueue:
             finally:
                 recovery.cancel()
 
-    async def _recover_forever(self, processor: Processor) -> None:
+    async def _recover_forever(self, processor: Processor, alive_file: Path | None) -> None:
         while True:
             try:
                 await self.recover_stalled(processor.session_factory)
+                if alive_file is not None:
+                    alive_file.touch()
             except Exception:  # the next round tries again; a worker keeps working meanwhile
                 log.exception("stalled-job recovery failed")
             await asyncio.sleep(self.recovery_s)

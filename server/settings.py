@@ -85,6 +85,11 @@ class Settings(BaseSettings):
     # orphan sweep (`foodvol blobs gc`) leaves it.
     blob_gc_grace_s: float = Field(default=3600.0, ge=0.0)
 
+    # Tests and bench.scale only: replace the pipeline with one that decodes nothing further and
+    # measures nothing (no items, a warning), to count queue and storage costs alone. Never set
+    # in a deployment: every result would be empty.
+    test_stand_in_pipeline: bool = False
+
     @model_validator(mode="after")
     def _consistent(self) -> Settings:
         if self.job_queue and not (self.database_url or "").startswith("postgresql"):
