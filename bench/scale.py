@@ -11,7 +11,7 @@ started, and -> result stored) p50/p95. On 2 cores more workers cannot be faster
 shows the overhead of running more of them.
 
 Results pages: a fresh schema filled with generate_series (one item per done capture, 20
-studies, 2,000 participants, 500 devices, a minute apart), ANALYZE, then the first and a deep
+studies, 300 items a participant, 600 a device, a minute apart), ANALYZE, then the first and a deep
 keyset page of /v1/results' own query (server.results.fetch_page, 50 rows) for a researcher's
 study, one participant, a device, and a time window; median of repeated runs. A page must not
 grow with the table.
@@ -57,30 +57,34 @@ def drop_schema(schema: str) -> None:
     engine.dispose()
 
 
+def participants(n: int) -> int:
+    return max(1, n // 300)  # 300 items each, whatever the table holds
+
+
+def devices(n: int) -> int:
+    return max(1, n // 600)
+
+
 def fill_results(conn, n: int) -> None:
     """n done captures with one result and one item each, in the tables' real shape, by SQL
-    (foreign-key triggers off for the load: the rows are consistent by construction)."""
+    (foreign-key triggers off for the load: the rows are consistent by construction): 20
+    studies, 300 items a participant, 600 a device, one a minute."""
     conn.execute(text("SET session_replication_role = replica"))
-    conn.execute(
-        text(
-            """
-        INSERT INTO captures (id, capture_id, device_id, participant_id, study_id, captured_at, received_at,
-                              sort_at, request_sha256, metadata_json, status, updated_at, current_result_id)
-        SELECT 'c' || i, 'c' || i, 'dev-' || (i % 500), 'p-' || (i % 2000), 's-' || (i % 20), t, t, t,
-               md5(i::text), '{}', 'done', t, i
-          FROM (SELECT i, CAST(:t0 AS timestamptz) + i * interval '1 minute' AS t FROM generate_series(1, :n) i) g;
-        INSERT INTO results (id, capture_pk, version, created_at, status, pipeline_version, body)
-        SELECT i, 'c' || i, 1, now(), 'done', 'bench', '{}' FROM generate_series(1, :n) i;
-        INSERT INTO result_items (id, result_id, capture_pk, item_id, position, study_id, participant_id,
-                                  device_id, sort_at, body)
-        SELECT i, i, 'c' || i, md5(i::text), 0, 's-' || (i % 20), 'p-' || (i % 2000), 'dev-' || (i % 500),
-               CAST(:t0 AS timestamptz) + i * interval '1 minute',
-               json_build_object('label', 'rice', 'volume_ml', i % 400, 'mask_index', 1)
-          FROM generate_series(1, :n) i;
-        """
-        ),
-        {"n": n, "t0": T0},
-    )
+    p, d = participants(n), devices(n)
+    series = "(SELECT i, CAST(:t0 AS timestamptz) + i * interval '1 minute' AS t FROM generate_series(1, :n) i) g"
+    for statement in (
+        f"""INSERT INTO captures (id, capture_id, device_id, participant_id, study_id, captured_at, received_at,
+                                  sort_at, request_sha256, metadata_json, status, updated_at, current_result_id)
+            SELECT 'c' || i, 'c' || i, 'dev-' || (i % {d}), 'p-' || (i % {p}), 's-' || (i % 20), t, t, t,
+                   md5(i::text), '{{}}', 'done', t, i FROM {series}""",
+        f"""INSERT INTO results (id, capture_pk, version, created_at, status, pipeline_version, body)
+            SELECT i, 'c' || i, 1, t, 'done', 'bench', '{{}}' FROM {series}""",
+        f"""INSERT INTO result_items (id, result_id, capture_pk, item_id, position, study_id, participant_id,
+                                      device_id, sort_at, body)
+            SELECT i, i, 'c' || i, md5(i::text), 0, 's-' || (i % 20), 'p-' || (i % {p}), 'dev-' || (i % {d}), t,
+                   json_build_object('label', 'rice', 'volume_ml', i % 400, 'mask_index', 1) FROM {series}""",
+    ):
+        conn.execute(text(statement), {"n": n, "t0": T0})
     conn.execute(text("SET session_replication_role = DEFAULT"))
     for table in ("captures", "results", "result_items"):
         conn.execute(text(f"ANALYZE {table}"))
@@ -95,8 +99,8 @@ def page_cases(n: int):
     window = (T0 + timedelta(minutes=n // 3), T0 + timedelta(minutes=n // 3 + 20_000))
     return [
         ("study (researcher)", researcher, {}),
-        ("participant", admin, {"participant_id": "p-1203"}),
-        ("device", admin, {"device_id": "dev-77"}),
+        ("participant", admin, {"participant_id": f"p-{participants(n) // 2}"}),
+        ("device", admin, {"device_id": f"dev-{devices(n) // 3}"}),
         ("time window", admin, {"since": window[0], "until": window[1]}),
         ("everything (admin)", admin, {}),
     ]

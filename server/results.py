@@ -15,7 +15,7 @@ import json
 from collections.abc import Iterator
 from datetime import datetime
 
-from sqlalchemy import and_, or_, select
+from sqlalchemy import select, tuple_
 from sqlalchemy.orm import Session, sessionmaker
 
 from core.errors import Forbidden, InvalidInput
@@ -55,7 +55,10 @@ class Filters:
     def statement(self):
         stmt = (
             select(ResultItem, Capture, Result)
-            .join(Capture, and_(Capture.id == ResultItem.capture_pk, Capture.current_result_id == ResultItem.result_id))
+            # The item's result is its capture's current one. One equality says both (a result
+            # belongs to one capture): the planner then estimates the join's rows right and pages
+            # through the filter's index instead of sorting everything the filter matches.
+            .join(Capture, Capture.current_result_id == ResultItem.result_id)
             .join(Result, Result.id == ResultItem.result_id)
             .where(Capture.status == "done")
         )
@@ -93,15 +96,19 @@ def decode_token(filters: Filters, token: str) -> tuple[datetime, int]:
     return sort_at, item_pk
 
 
-def fetch_page(session: Session, filters: Filters, page_size: int, after: tuple[datetime, int] | None):
-    """Up to page_size rows after the keyset position, and whether more follow."""
+def page_statement(filters: Filters, page_size: int, after: tuple[datetime, int] | None):
+    """The query of one page: page_size + 1 rows after the keyset position."""
     stmt = filters.statement()
     if after is not None:
-        sort_at, item_pk = after
-        stmt = stmt.where(
-            or_(ResultItem.sort_at < sort_at, and_(ResultItem.sort_at == sort_at, ResultItem.id < item_pk))
-        )
-    rows = session.execute(stmt.limit(page_size + 1)).all()
+        # A row comparison, which an index on (..., sort_at, id) starts its scan at; the
+        # equivalent OR of two conditions would be read from the newest row on and filtered.
+        stmt = stmt.where(tuple_(ResultItem.sort_at, ResultItem.id) < tuple_(after[0], after[1]))
+    return stmt.limit(page_size + 1)
+
+
+def fetch_page(session: Session, filters: Filters, page_size: int, after: tuple[datetime, int] | None):
+    """Up to page_size rows after the keyset position, and whether more follow."""
+    rows = session.execute(page_statement(filters, page_size, after)).all()
     return rows[:page_size], len(rows) > page_size
 
 

@@ -64,6 +64,7 @@ class Capture(Base):
         Index("ix_captures_meal", "meal_id"),
         Index("ix_captures_participant_sort", "participant_id", "sort_at"),
         Index("ix_captures_status_received", "status", "received_at"),
+        Index("ix_captures_current_result", "current_result_id"),
     )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)

@@ -6,6 +6,7 @@ and its job commit together or not at all; a worker SIGKILLed mid-job; two worke
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import os
 import signal
@@ -43,6 +44,11 @@ QUEUE_ENV = {
     "FOODVOL_WORKER_STALLED_S": "2",
     "FOODVOL_WORKER_RECOVERY_S": "0.5",
 }
+
+
+@functools.cache
+def _base_capture(seed: int):
+    return make_box_capture(seed, device_id=f"dev-{seed}")
 
 
 class Stack:
@@ -100,10 +106,15 @@ class Stack:
 
     def post(self, seed: int, capture_id: str | None = None) -> str:
         """A new capture; with capture_id, one of ten images under a new id (same parts)."""
-        cap = make_box_capture(seed if capture_id is None else seed % 10, device_id=f"dev-{seed % 7}")
-        if capture_id is not None:
-            cap.metadata["capture_id"] = capture_id
-        r = self.client.post("/v1/captures", files=cap.multipart(), headers=self.headers)
+        if capture_id is None:
+            files = make_box_capture(seed, device_id=f"dev-{seed % 7}").multipart()
+        else:
+            cap = _base_capture(seed % 10)
+            files = {
+                **cap.multipart(),
+                "metadata": (None, json.dumps({**cap.metadata, "capture_id": capture_id}), "application/json"),
+            }
+        r = self.client.post("/v1/captures", files=files, headers=self.headers)
         assert r.status_code == 202, r.text
         return r.json()["id"]
 

@@ -29,6 +29,8 @@ INDEXES = {
     "ix_result_items_participant_sort": ("result_items", ["participant_id", "sort_at", "id"]),
     "ix_result_items_device_sort": ("result_items", ["device_id", "sort_at", "id"]),
     "ix_captures_status_received": ("captures", ["status", "received_at"]),
+    # /v1/results joins an item to its capture by the capture's current result
+    "ix_captures_current_result": ("captures", ["current_result_id"]),
 }
 
 _DROP_PROCRASTINATE = """
