@@ -1,14 +1,15 @@
 """Scale benchmark on the PostgreSQL of this machine: the job queue and the results pages.
 
-    python -m bench.scale [--n 60] [--workers 1,2,4] [--stand-in] [--items 10000,1000000] [--record]
+    python -m bench.scale [--n 60] [--workers 1,2,4] [--stand-in] [--items 10000,1000000] [--skip-queue] [--skip-pages]
 
-Queue: for each worker count, a fresh schema, that many `foodvol worker` processes (one job at a
-time each), then n captures posted through the API in this process (the 320x240 synthetic box
-capture of the server tests, masks supplied, the real pipeline; --stand-in: the stand-in
-pipeline, which counts the queue's and the storage's own costs). Reported: captures/s from the
-first capture stored to the last result stored, and the queue latency (capture stored -> job
-started, and -> result stored) p50/p95. On 2 cores more workers cannot be faster: the ratio
-shows the overhead of running more of them.
+Queue: for each worker count, a fresh schema; n captures posted through the API in this process
+(the 320x240 synthetic box capture of the server tests, masks supplied) as a backlog; then that
+many `foodvol worker` processes (one job at a time each, the real pipeline; --stand-in: the
+stand-in pipeline, which counts the queue's and the storage's own costs). Reported: the rate the
+backlog drains at (first job started to last result stored) and a job's run time; then 10
+captures one at a time into the idle queue: the pickup latency (capture stored -> job started;
+LISTEN/NOTIFY wakes a worker) and stored -> result. On 2 cores more workers cannot be faster:
+the ratio shows the overhead of running more of them.
 
 Results pages: a fresh schema filled with generate_series (one item per done capture, 20
 studies, 300 items a participant, 600 a device, a minute apart), ANALYZE, then the first and a deep
@@ -162,7 +163,7 @@ def _percentile(values: list[float], q: float) -> float:
     return values[min(len(values) - 1, int(round(q / 100 * (len(values) - 1))))]
 
 
-def bench_queue(n: int, workers: int, stand_in: bool) -> str:
+def bench_queue(n: int, workers: int, stand_in: bool, idle_n: int = 10) -> str:
     from fastapi.testclient import TestClient
 
     from server.app import create_app
@@ -189,6 +190,8 @@ def bench_queue(n: int, workers: int, stand_in: bool) -> str:
         with TestClient(app) as client:
             with app.state.session_factory() as session:
                 headers = {"Authorization": f"Bearer {create_token(session, 'admin')}"}
+            # The backlog first, then the workers: the drain rate is the workers' own.
+            pks = _post(client, headers, captures)
             for _ in range(workers):
                 procs.append(
                     subprocess.Popen(
@@ -199,40 +202,11 @@ def bench_queue(n: int, workers: int, stand_in: bool) -> str:
                         stderr=subprocess.DEVNULL,
                     )
                 )
-            deadline = time.monotonic() + 120
-            while True:  # every worker up (registered) before the first capture
-                with app.state.session_factory() as s:
-                    up = s.execute(text("SELECT count(*) FROM procrastinate_workers")).scalar()
-                if up >= workers:
-                    break
-                if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
-                    raise SystemExit("the workers did not start")
-                time.sleep(0.2)
-            for cap in captures:
-                r = client.post("/v1/captures", files=cap.multipart(), headers=headers)
-                assert r.status_code == 202, r.text
-            deadline = time.monotonic() + 60 + 5 * n
-            while True:
-                with app.state.session_factory() as s:
-                    left = s.execute(
-                        text("SELECT count(*) FROM captures WHERE status NOT IN ('done', 'failed')")
-                    ).scalar()
-                if left == 0:
-                    break
-                if time.monotonic() > deadline:
-                    raise SystemExit(f"{left} captures still not done")
-                time.sleep(0.2)
-            with app.state.session_factory() as s:
-                rows = s.execute(
-                    text(
-                        """
-                    SELECT c.received_at, r.created_at AS stored_at, c.status,
-                           (SELECT min(e.at) FROM procrastinate_jobs j JOIN procrastinate_events e ON e.job_id = j.id
-                             WHERE j.args->>'capture_pk' = c.id AND e.type = 'started') AS started_at
-                      FROM captures c JOIN results r ON r.capture_pk = c.id
-                    """
-                    )
-                ).all()
+            rows = _wait(app, pks, procs)
+            # Idle pickup: one capture at a time into the empty queue, each waited for.
+            idle = []
+            for cap in [make_box_capture(10_000 + i, device_id="idle") for i in range(idle_n)]:
+                idle += _wait(app, _post(client, headers, [cap]), procs)
     finally:
         for p in procs:
             p.send_signal(signal.SIGTERM)
@@ -241,14 +215,54 @@ def bench_queue(n: int, workers: int, stand_in: bool) -> str:
         app.state.engine.dispose()
         drop_schema(schema)
     done = sum(1 for r in rows if r.status == "done")
-    span = (max(r.stored_at for r in rows) - min(r.received_at for r in rows)).total_seconds()
-    wait = [(r.started_at - r.received_at).total_seconds() * 1000 for r in rows]
-    total = [(r.stored_at - r.received_at).total_seconds() * 1000 for r in rows]
+    span = (max(r.stored_at for r in rows) - min(r.started_at for r in rows)).total_seconds()
+
+    def ms(rs, start, end, q):
+        return _percentile([(getattr(r, end) - getattr(r, start)).total_seconds() * 1000 for r in rs], q)
+
     return (
-        f"  {workers} worker{'s' if workers > 1 else ' '}: {n / span:5.2f} captures/s ({done}/{n} done in {span:.1f} s); "
-        f"stored -> started p50 {_percentile(wait, 50):7.0f} ms p95 {_percentile(wait, 95):7.0f} ms; "
-        f"stored -> result p50 {_percentile(total, 50):7.0f} ms p95 {_percentile(total, 95):7.0f} ms"
+        f"  {workers} worker{'s' if workers > 1 else ' '}: backlog of {n} drained at {n / span:5.2f} captures/s "
+        f"({done} done in {span:5.1f} s, job started -> result p50 {ms(rows, 'started_at', 'stored_at', 50):4.0f} ms); "
+        f"idle queue ({len(idle)} one at a time): stored -> started p50 {ms(idle, 'received_at', 'started_at', 50):4.0f} ms "
+        f"p95 {ms(idle, 'received_at', 'started_at', 95):4.0f} ms, -> result p50 {ms(idle, 'received_at', 'stored_at', 50):4.0f} ms"
     )
+
+
+def _post(client, headers, captures) -> list[str]:
+    pks = []
+    for cap in captures:
+        r = client.post("/v1/captures", files=cap.multipart(), headers=headers)
+        assert r.status_code == 202, r.text
+        pks.append(r.json()["id"])
+    return pks
+
+
+def _wait(app, pks: list[str], procs) -> list:
+    """Wait until every capture is settled; each one's stored, job started and result stored times."""
+    deadline = time.monotonic() + 120 + 5 * len(pks)
+    while True:
+        with app.state.session_factory() as s:
+            left = s.execute(
+                text("SELECT count(*) FROM captures WHERE id = ANY(:p) AND status NOT IN ('done', 'failed')"),
+                {"p": pks},
+            ).scalar()
+        if left == 0:
+            break
+        if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+            raise SystemExit(f"{left} captures still not done (or a worker exited)")
+        time.sleep(0.02)
+    with app.state.session_factory() as s:
+        return s.execute(
+            text(
+                """
+            SELECT c.received_at, r.created_at AS stored_at, c.status,
+                   (SELECT min(e.at) FROM procrastinate_jobs j JOIN procrastinate_events e ON e.job_id = j.id
+                     WHERE j.args->>'capture_pk' = c.id AND e.type = 'started') AS started_at
+              FROM captures c JOIN results r ON r.capture_pk = c.id WHERE c.id = ANY(:p)
+            """
+            ),
+            {"p": pks},
+        ).all()
 
 
 @records("scale")
@@ -264,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench.scale on {describe()}; PostgreSQL at {PG_URL.rsplit('@', 1)[-1]}")
     if not args.skip_queue:
         pipeline = "stand-in pipeline" if args.stand_in else "real pipeline, masks supplied"
-        print(f"queue: {args.n} synthetic 320x240 captures posted in process, {pipeline}, one job per worker at a time")
+        print(f"queue: a backlog of {args.n} synthetic 320x240 captures, {pipeline}, one job per worker at a time")
         for w in (int(x) for x in args.workers.split(",")):
             print(bench_queue(args.n, w, args.stand_in), flush=True)
     if not args.skip_pages:

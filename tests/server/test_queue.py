@@ -290,15 +290,16 @@ def test_a_worker_killed_mid_job_loses_nothing_and_adds_no_second_result(stack):
             break
         assert victim.poll() is None and time.monotonic() < deadline, stack.log("victim")
         time.sleep(0.005)
-    killed_pk = running[0]["capture_pk"]
-    assert any(j["status"] == "doing" for j in stack.jobs(pks)), "the kill landed inside the job"
+    # The victim was the only worker: what is still `doing` now is what it was killed in.
+    killed = [j["args"]["capture_pk"] for j in stack.jobs(pks) if j["status"] == "doing"]
+    assert len(killed) == 1, "the kill landed inside a job"
     stack.worker("rescuer")
     statuses = stack.wait_settled(pks, timeout_s=90)
     assert set(statuses.values()) == {"done"}
     for pk in pks:
         assert stack.versions(pk) == [(1, "done")], pk
-    killed = next(j for j in stack.jobs(pks) if j["args"]["capture_pk"] == killed_pk)
-    assert killed["status"] == "succeeded" and killed["starts"] == 2 and killed["attempts"] >= 1
+    job = next(j for j in stack.jobs(pks) if j["args"]["capture_pk"] == killed[0])
+    assert job["status"] == "succeeded" and job["starts"] == 2 and job["attempts"] >= 1
     assert all(j["status"] == "succeeded" for j in stack.jobs(pks))
 
 
@@ -356,29 +357,51 @@ def test_a_poison_capture_ends_failed_after_n_tries_without_blocking_the_others(
         assert job_counts(s)["failed"] >= 1
 
 
-def test_the_job_of_a_worker_that_died_on_its_last_try_ends_failed(stack):
-    pk = stack.post(60)
-    queue = stack.app.state.queue
+def _as_if_a_worker_died_in(stack: Stack, pk: str, attempts: int) -> None:
+    """The capture's job `doing` in a worker whose heartbeat stopped an hour ago."""
     with stack.session() as s:
-        # A worker fetched the job on its last try, then died: its heartbeat is old.
         worker_id = s.execute(text("SELECT procrastinate_register_worker_v1()")).scalar()
-        job_id = stack.jobs([pk])[0]["id"]
         s.execute(
             text("UPDATE procrastinate_jobs SET status = 'doing', worker_id = :w, attempts = :a WHERE id = :j"),
-            {"w": worker_id, "a": MAX_ATTEMPTS - 1, "j": job_id},
+            {"w": worker_id, "a": attempts, "j": stack.jobs([pk])[0]["id"]},
         )
         s.execute(
             text("UPDATE procrastinate_workers SET last_heartbeat = now() - interval '1 hour' WHERE id = :w"),
             {"w": worker_id},
         )
-        s.execute(text("UPDATE captures SET status = 'processing' WHERE id = :pk"), {"pk": pk})
         s.commit()
+
+
+def _recover(stack: Stack) -> int:
+    queue = stack.app.state.queue
 
     async def recover():
         async with queue.app.open_async():
             return await queue.recover_stalled(stack.app.state.session_factory)
 
-    assert asyncio.run(recover()) >= 1
+    return asyncio.run(recover())
+
+
+def test_a_worker_that_died_after_storing_the_result_leaves_one_result(stack):
+    """Killed between the result's commit and the job's: the retried job finds the capture
+    settled after the version it was deferred at, and stores nothing more."""
+    pk = stack.post(61)
+    stack.app.state.processor.process(pk)  # what the dead worker committed
+    _as_if_a_worker_died_in(stack, pk, attempts=0)
+    assert _recover(stack) >= 1 and stack.jobs([pk])[0]["status"] == "todo"
+    time.sleep(0.3)  # the back-off before the next try
+    _run_inline_worker(stack)
+    assert stack.jobs([pk])[0]["status"] == "succeeded" and stack.jobs([pk])[0]["starts"] == 2  # dead run, retry
+    assert stack.versions(pk) == [(1, "done")] and stack.statuses([pk]) == {pk: "done"}
+
+
+def test_the_job_of_a_worker_that_died_on_its_last_try_ends_failed(stack):
+    pk = stack.post(60)
+    _as_if_a_worker_died_in(stack, pk, attempts=MAX_ATTEMPTS - 1)
+    with stack.session() as s:
+        s.execute(text("UPDATE captures SET status = 'processing' WHERE id = :pk"), {"pk": pk})
+        s.commit()
+    assert _recover(stack) >= 1
     assert stack.statuses([pk]) == {pk: "failed"}
     assert [j["status"] for j in stack.jobs([pk])] == ["failed"]
     with stack.session() as s:
