@@ -313,7 +313,7 @@ def test_two_workers_and_200_captures_none_lost_none_twice(stack):
     stack.env["FOODVOL_TEST_STAND_IN_PIPELINE"] = "true"
     try:
         stack.worker("w1")
-        stack.worker("w2")
+        stack.worker("w2", "--concurrency", "2")  # two jobs at once in this one
     finally:
         del stack.env["FOODVOL_TEST_STAND_IN_PIPELINE"]
     statuses = stack.wait_settled(pks, timeout_s=150)
