@@ -13,7 +13,8 @@
     │   ├── NotFound (404)
     │   ├── IdempotencyConflict (422)
     │   ├── NotImplementedYet (501)
-    │   └── Conflict (409)            e.g. reprocess while processing
+    │   ├── Conflict (409)            e.g. reprocess while processing
+    │   └── TooManyRequests (429)     e.g. repeated failed authentication; retry_after_s
     └── PipelineError                 the input was valid but could not be measured;
         ├── DegenerateGeometry        stored on the capture as its error
         └── ModelError
@@ -125,3 +126,14 @@ class Conflict(ClientError):
 
     code = "conflict"
     http_status = 409
+
+
+class TooManyRequests(ClientError):
+    """Slow down: retry after retry_after_s seconds (the Retry-After header)."""
+
+    code = "too_many_requests"
+    http_status = 429
+
+    def __init__(self, message: str, *, retry_after_s: int, code: str | None = None) -> None:
+        super().__init__(message, code=code)
+        self.retry_after_s = max(1, int(retry_after_s))

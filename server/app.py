@@ -9,10 +9,11 @@ repository, processor).
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import logging
 import re
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, suppress
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -21,17 +22,20 @@ from sqlalchemy import inspect as sa_inspect
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from core.errors import FoodvolError
+from core.errors import FoodvolError, TooManyRequests
 from core.threads import limit_numeric_threads
 from nutrient_db.bundle import ensure_loaded
 from nutrient_db.repository import FoodRepository
-from server.api import bowls, captures, corrections, exports, foods, health, meals, results
+from server.api import bowls, captures, corrections, exports, foods, health, meals, results, tokens
 from server.blobs import BlobStore
 from server.db.session import make_engine, make_session_factory, migrate
+from server.http_limits import PrintableUrlMiddleware, ReadDeadlineMiddleware
+from server.orphans import sweep_orphans
 from server.pipeline.run import run_pipeline
 from server.processing import Processor
 from server.schemas import ErrorBody
 from server.settings import Settings
+from server.throttle import FailureThrottle
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +46,7 @@ _HTTP_CODES = {
     404: "not_found",
     405: "method_not_allowed",
     406: "not_acceptable",
+    408: "request_timeout",
     409: "conflict",
     413: "payload_too_large",
     415: "unsupported_media_type",
@@ -139,6 +144,8 @@ def _install_error_handlers(app: FastAPI) -> None:
         if exc.http_status >= 500:
             log.error("%s on %s %s: %s", exc.code, request.method, request.url.path, exc.message)
         headers = {"WWW-Authenticate": "Bearer"} if exc.http_status == 401 else None
+        if isinstance(exc, TooManyRequests):
+            headers = {"Retry-After": str(exc.retry_after_s)}
         return _error_response(exc.http_status, exc.code, exc.message, headers)
 
     @app.exception_handler(RequestValidationError)
@@ -196,6 +203,25 @@ def _load_food_repository(engine, session_factory):
     return FoodRepository(session_factory)
 
 
+def maintain(processor: Processor, settings: Settings) -> None:
+    """Reclaim the captures whose run died (lease ended), run those the embedded default
+    stored but never ran (a crash between commit and run; workers take them otherwise), and
+    delete orphan blobs. At start-up and every reclaim_interval_s."""
+    processor.reclaim()
+    if settings.process_inline:
+        processor.process_queued(older_than_s=settings.lease_s)
+    sweep_orphans(processor.session_factory, processor.blobs, settings.orphan_blob_grace_s)
+
+
+async def _maintenance_loop(processor: Processor, settings: Settings) -> None:
+    while True:
+        try:
+            await asyncio.to_thread(maintain, processor, settings)
+        except Exception:  # the database may be down for a while: try again next time
+            log.exception("maintenance (reclaim, orphan sweep) failed")
+        await asyncio.sleep(settings.reclaim_interval_s)
+
+
 def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
     settings = settings or Settings()
 
@@ -217,20 +243,29 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
         app.state.segmenter = segmenter
         app.state.segmenter_error = segmenter_error
         app.state.food_repository = food_repository
-        app.state.processor = Processor(
+        processor = app.state.processor = Processor(
             session_factory,
             blobs,
             fn,
             settings.limits,
+            lease_s=settings.lease_s,
+            max_runs=settings.pipeline_runs(),
         )
+        app.state.auth_throttle = FailureThrottle(settings.auth_max_failures, settings.auth_window_s)
+        processor.reclaim()  # runs that died before this start; the loop below runs them
         log.info(
-            "foodvol ready: database %s, data dir %s",
+            "foodvol ready: database %s, data dir %s, %d pipeline runs at once",
             engine.url.render_as_string(hide_password=True),
             settings.data_dir,
+            processor.max_runs,
         )
+        task = asyncio.create_task(_maintenance_loop(processor, settings))
         try:
             yield
         finally:
+            task.cancel()
+            with suppress(asyncio.CancelledError):
+                await task
             engine.dispose()
 
     app = FastAPI(
@@ -241,13 +276,19 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
         "'Authorization: Bearer <token>' (create one with 'foodvol token create').",
         lifespan=lifespan,
     )
+    app.state.settings = settings  # also before start-up, for the serving options (server.cli)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        ReadDeadlineMiddleware, body_timeout_s=settings.body_timeout_s, idle_timeout_s=settings.body_idle_timeout_s
+    )
+    app.add_middleware(PrintableUrlMiddleware)
     _install_error_handlers(app)
     for module in (captures, results, bowls, foods, health):
         app.include_router(module.router)
     app.include_router(corrections.router)
     app.include_router(meals.router)
     app.include_router(exports.router)
+    app.include_router(tokens.router)
     _document_body_errors(app)
     return app
 

@@ -45,6 +45,7 @@ class BlobStore:
         digest = sha256_hex(data)
         target = self.path(digest)
         if target.exists() and target.stat().st_size == len(data):
+            os.utime(target)  # in use again: not an orphan for the sweep (server.orphans)
             return digest
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-")

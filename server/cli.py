@@ -1,7 +1,9 @@
 """`foodvol`: the console command.
 
     foodvol serve [--host 127.0.0.1] [--port 8000]
-    foodvol token create --role device|researcher|admin [--study ID] [--device ID]
+    foodvol token create --role device|researcher|admin [--study ID] [--device ID] [--expires-in 30d]
+    foodvol token list [--all]
+    foodvol token revoke ID
     foodvol worker [--once]
     foodvol demo [--n 20] [--data-dir var/demo]
 
@@ -33,33 +35,99 @@ def _settings(args):
     return Settings(**overrides)
 
 
+def uvicorn_options(settings) -> dict:
+    """The read timeouts of docs/hardening.md, as uvicorn options: the request head within
+    header_timeout_s (the body's deadline is the app's ReadDeadlineMiddleware)."""
+    from server.http_limits import h11_with_header_timeout
+
+    return {"http": h11_with_header_timeout(settings.header_timeout_s), "timeout_keep_alive": 5}
+
+
 def cmd_serve(args) -> int:
     import uvicorn
 
     from server.app import create_app
 
-    uvicorn.run(create_app(_settings(args)), host=args.host, port=args.port, log_level=args.log_level)
+    settings = _settings(args)
+    uvicorn.run(
+        create_app(settings), host=args.host, port=args.port, log_level=args.log_level, **uvicorn_options(settings)
+    )
     return 0
 
 
-def cmd_token_create(args) -> int:
-    from core.errors import FoodvolError
-    from server.auth import create_token
+def _duration_s(text: str) -> float:
+    """'90s', '45m', '12h', '30d' (or plain seconds) -> seconds."""
+    units = {"s": 1, "m": 60, "h": 3600, "d": 86400}
+    text = text.strip().lower()
+    try:
+        if text and text[-1] in units:
+            return float(text[:-1]) * units[text[-1]]
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a duration: {text!r} (e.g. 90s, 45m, 12h, 30d)") from None
+
+
+def _token_session(args):
     from server.db.session import make_engine, make_session_factory, migrate
 
     settings = _settings(args)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     engine = make_engine(settings.resolved_database_url())
     migrate(engine)
+    return engine, make_session_factory(engine)
+
+
+def cmd_token_create(args) -> int:
+    from datetime import UTC, datetime, timedelta
+
+    from core.errors import FoodvolError
+    from server.auth import create_token
+
+    expires_at = None if args.expires_in is None else datetime.now(UTC) + timedelta(seconds=args.expires_in)
+    engine, session_factory = _token_session(args)
     try:
-        with make_session_factory(engine)() as session:
-            token = create_token(session, args.role, study_id=args.study, device_id=args.device)
+        with session_factory() as session:
+            token = create_token(session, args.role, study_id=args.study, device_id=args.device, expires_at=expires_at)
     except FoodvolError as exc:
         print(f"foodvol token create: {exc.message}", file=sys.stderr)
         return 2
     finally:
         engine.dispose()
     print(token)
+    return 0
+
+
+def cmd_token_list(args) -> int:
+    from server.auth import list_tokens, token_state
+    from server.db.models import utc
+
+    engine, session_factory = _token_session(args)
+    try:
+        with session_factory() as session:
+            rows = list_tokens(session, include_ended=args.all)
+    finally:
+        engine.dispose()
+    print("id\trole\tstudy\tdevice\tcreated\texpires\tstate")
+    for r in rows:
+        when = [utc(t).isoformat(timespec="seconds") if t else "-" for t in (r.created_at, r.expires_at)]
+        print("\t".join([r.id, r.role, r.study_id or "-", r.device_id or "-", *when, token_state(r)]))
+    return 0
+
+
+def cmd_token_revoke(args) -> int:
+    from core.errors import FoodvolError
+    from server.auth import revoke_token
+
+    engine, session_factory = _token_session(args)
+    try:
+        with session_factory() as session:
+            revoke_token(session, args.id)
+    except FoodvolError as exc:
+        print(f"foodvol token revoke: {exc.message}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
+    print(f"revoked {args.id}")
     return 0
 
 
@@ -73,8 +141,12 @@ def cmd_worker(args) -> int:
 
     async def run() -> int:
         async with app.router.lifespan_context(app):
-            processor = app.state.processor
+            processor, settings = app.state.processor, app.state.settings
+            reclaimed_at = 0.0
             while True:
+                if time.monotonic() - reclaimed_at >= settings.reclaim_interval_s:
+                    await asyncio.to_thread(processor.reclaim)  # runs of workers that died
+                    reclaimed_at = time.monotonic()
                 taken = await asyncio.to_thread(processor.process_queued)
                 if taken:
                     log.info("processed %d queued captures", taken)
@@ -100,7 +172,8 @@ class _ServerThread:
                 s.bind((host, 0))
                 port = s.getsockname()[1]
         self.url = f"http://{host}:{port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning"))
+        options = uvicorn_options(app.state.settings) if hasattr(app.state, "settings") else {}
+        self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", **options))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self) -> _ServerThread:
@@ -230,10 +303,21 @@ def build_parser() -> argparse.ArgumentParser:
     token_sub = token.add_subparsers(dest="token_command", required=True)
     create = token_sub.add_parser("create", help="print a new token on stdout (only its hash is stored)")
     create.add_argument("--role", required=True, choices=("device", "researcher", "admin"))
-    create.add_argument("--study", help="study id (required for researcher tokens)")
+    create.add_argument("--study", help="study id (required for device and researcher tokens)")
     create.add_argument("--device", help="device id (required for device tokens)")
+    create.add_argument(
+        "--expires-in", type=_duration_s, help="the token stops working after this long (90s, 45m, 12h, 30d)"
+    )
     create.add_argument("--data-dir", help="overrides FOODVOL_DATA_DIR")
     create.set_defaults(func=cmd_token_create)
+    listing = token_sub.add_parser("list", help="the tokens that work (ids, roles, studies; never the tokens)")
+    listing.add_argument("--all", action="store_true", help="also revoked and expired tokens")
+    listing.add_argument("--data-dir", help="overrides FOODVOL_DATA_DIR")
+    listing.set_defaults(func=cmd_token_list)
+    revoke = token_sub.add_parser("revoke", help="revoke a token by its id (from 'foodvol token list')")
+    revoke.add_argument("id")
+    revoke.add_argument("--data-dir", help="overrides FOODVOL_DATA_DIR")
+    revoke.set_defaults(func=cmd_token_revoke)
 
     worker = sub.add_parser(
         "worker", help="process queued captures (when the server runs with FOODVOL_PROCESS_INLINE=false)"

@@ -2,10 +2,12 @@
 
     ingest_capture()   parse and check the metadata, decode every part (the decode stage), then
                        store the capture row and its blobs in one commit (state `queued`);
-                       idempotent on (device_id, capture_id)
+                       idempotent on (study_id, device_id, capture_id)
     submit_capture()   POST /v1/captures: ingest, process in process when the server does
-                       (embedded default), and record the first answer, which a retry with the
-                       same key gets again byte for byte (API.md)
+                       (embedded default), and record the first final answer (201), which a
+                       retry with the same key gets again byte for byte (API.md); a retry of a
+                       capture not yet measured gets its state, and in process runs it if its
+                       run died (queued, or its lease ended)
 
 A rejected request stores nothing.
 """
@@ -14,19 +16,21 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import time
 import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
+import numpy as np
 from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from core.errors import IdempotencyConflict, InvalidInput
-from core.metadata import CaptureMetadata
-from server.auth import Principal, check_can_create_capture
+from core.errors import Conflict, IdempotencyConflict, InvalidInput, PayloadTooLarge
+from core.metadata import CaptureMetadata, check_text
+from server.auth import Principal, capture_study
 from server.blobs import BlobStore, strip_metadata
 from server.db.models import Capture, CaptureBlob, utc
 from server.pipeline.decode import PARTS, Limits, content_type_of, decode_capture
@@ -54,11 +58,49 @@ def validation_message(exc: ValidationError, prefix: str) -> str:
     return "; ".join(lines)
 
 
+# The metadata of API.md nests four levels deep; a document much deeper is an attack on the
+# parser (Python's json recurses), and a megabyte holds thousands of clicked points.
+MAX_METADATA_DEPTH = 32
+MAX_METADATA_BYTES = 1024 * 1024
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+
+
+def json_depth(raw: bytes) -> int:
+    """The deepest nesting of arrays and objects in a JSON text, counted without parsing it."""
+    brackets = np.frombuffer(re.sub(rb"[^\[\]{}]", b"", _JSON_STRING.sub(b"", raw)), dtype=np.uint8)
+    if brackets.size == 0:
+        return 0
+    steps = np.where((brackets == ord("[")) | (brackets == ord("{")), 1, -1)
+    return int(np.cumsum(steps).max())
+
+
 def parse_metadata(raw: bytes | str) -> tuple[CaptureMetadata, dict]:
-    """The metadata part -> (validated model, the parsed JSON as sent)."""
+    """The metadata part (as sent: a text field or a file, UTF-8) -> (validated model, the
+    parsed JSON as sent). The same limits apply however it was sent."""
+    data = raw.encode("utf-8", "surrogatepass") if isinstance(raw, str) else bytes(raw)
+    if len(data) > MAX_METADATA_BYTES:
+        raise PayloadTooLarge(
+            f"the 'metadata' part is {len(data)} bytes, more than the limit of {MAX_METADATA_BYTES}: "
+            "send the JSON object of API.md, not data",
+            code="metadata_too_large",
+        )
     try:
-        doc = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InvalidInput(
+            f"the 'metadata' part is not valid UTF-8 (byte {exc.start}): encode the JSON as UTF-8",
+            code="invalid_metadata",
+        ) from None
+    depth = json_depth(data)
+    if depth > MAX_METADATA_DEPTH:
+        raise InvalidInput(
+            f"the 'metadata' JSON nests {depth} levels deep, more than {MAX_METADATA_DEPTH}: the metadata of "
+            "API.md nests four",
+            code="invalid_metadata",
+        )
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
         raise InvalidInput(
             f"the 'metadata' part is not valid JSON ({exc}): send the JSON object of API.md", code="invalid_metadata"
         ) from None
@@ -110,18 +152,21 @@ def ingest_capture(
         idempotency_key = idempotency_key.strip()
         if not idempotency_key or len(idempotency_key) > 128:
             raise InvalidInput("the Idempotency-Key header must be 1 to 128 characters", code="invalid_idempotency_key")
+        try:
+            check_text(idempotency_key)
+        except ValueError as exc:
+            raise InvalidInput(f"the Idempotency-Key header {exc}", code="invalid_idempotency_key") from None
         if meta.capture_id is not None and meta.capture_id != idempotency_key:
             raise InvalidInput(
                 f"the Idempotency-Key header ({idempotency_key!r}) differs from metadata.capture_id "
                 f"({meta.capture_id!r}): send the same value, or only one of them",
                 code="idempotency_key_mismatch",
             )
-    check_can_create_capture(principal, meta.device_id, meta.study_id)
-    study_id = meta.study_id or principal.study_id
+    study_id = capture_study(principal, meta.device_id, meta.study_id)
     capture_id = meta.capture_id or idempotency_key or str(uuid.uuid4())
     fingerprint = request_fingerprint(doc, parts)
 
-    existing = _existing(session, meta.device_id, capture_id, fingerprint)
+    existing = _existing(session, study_id, meta.device_id, capture_id, fingerprint)
     if existing is not None:
         return IngestOutcome(existing, replayed=True)
 
@@ -157,19 +202,19 @@ def ingest_capture(
     try:
         session.commit()
     except IntegrityError:
-        # A concurrent identical post won the race on (device_id, capture_id).
+        # A concurrent identical post won the race on (study_id, device_id, capture_id).
         session.rollback()
-        existing = _existing(session, meta.device_id, capture_id, fingerprint)
+        existing = _existing(session, study_id, meta.device_id, capture_id, fingerprint)
         if existing is None:
             raise
         return IngestOutcome(existing, replayed=True)
     return IngestOutcome(capture.id, replayed=False, inputs=inputs, decode_ms=decode_ms)
 
 
-def _existing(session: Session, device_id: str, capture_id: str, fingerprint: str) -> str | None:
+def _existing(session: Session, study_id: str, device_id: str, capture_id: str, fingerprint: str) -> str | None:
     row = session.execute(
         select(Capture.id, Capture.request_sha256).where(
-            Capture.device_id == device_id, Capture.capture_id == capture_id
+            Capture.study_id == study_id, Capture.device_id == device_id, Capture.capture_id == capture_id
         )
     ).first()
     if row is None:
@@ -202,22 +247,28 @@ def submit_capture(
     limits: Limits,
     process_inline: bool,
 ) -> Answer:
-    """Ingest, process in process if the server does (the decoded inputs go straight to the
-    pipeline), and answer; the first answer is stored with the capture for its retries."""
-    with session_factory() as session:
+    """Ingest (decoding under one of the processor's run slots), process in process if the
+    server does (the decoded inputs go straight to the pipeline), and answer; the first final
+    answer is stored with the capture for its retries."""
+    with processor.slot(), session_factory() as session:
         outcome = ingest_capture(
             session, blobs, principal, upload.metadata_raw, upload.parts, upload.idempotency_key, limits
         )
-    if not outcome.replayed and process_inline:
-        processor.process(outcome.capture_pk, inputs=outcome.inputs, decode_ms=outcome.decode_ms)
+    if process_inline:
+        try:
+            # A first post runs its capture; a retry runs it only if its run died (queued
+            # after a crash, or its lease ended): process() claims exactly, or leaves it.
+            processor.process(outcome.capture_pk, inputs=outcome.inputs, decode_ms=outcome.decode_ms)
+        except Conflict:
+            pass  # a live run holds it (e.g. the first post while its retry arrives): its state so far
     with session_factory() as session:
         capture = session.get(Capture, outcome.capture_pk)
         if outcome.replayed and capture.first_response_json is not None:
             return Answer(capture.first_response_status, capture.first_response_json, capture.id, True)
-        status = 201 if capture.status in ("done", "failed") else 202
+        final = capture.status in ("done", "failed")
         body = CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json")
-        if not outcome.replayed:
-            capture.first_response_json, capture.first_response_status = body, status
+        if final:
+            capture.first_response_json, capture.first_response_status = body, 201
             session.commit()
-        # A replay before the first request was answered gets the state so far.
-        return Answer(status, body, capture.id, outcome.replayed)
+        # Not measured yet (queued for a worker, or a run in progress): the state so far, 202.
+        return Answer(201 if final else 202, body, capture.id, outcome.replayed)

@@ -138,7 +138,10 @@ def scope_where(principal: Principal, study_id: str | None):
         if study_id is not None and study_id != principal.study_id:
             raise Forbidden(f"this researcher token reads study {principal.study_id!r} only, not {study_id!r}")
         study_id = principal.study_id
-    if principal.role == "device":
+    if principal.role == "device":  # its own (study, device) pair, never the device id alone
+        if study_id is not None and study_id != principal.study_id:
+            raise Forbidden(f"this device token reads study {principal.study_id!r} only, not {study_id!r}")
+        study_id = principal.study_id
         conds.append(Capture.device_id == principal.device_id)
     if study_id is not None:
         conds.append(Capture.study_id == study_id)

@@ -6,20 +6,34 @@ capture id alone, decoding the stored blobs through the same decode stage. Its `
 attribute (CaptureInputs -> PipelineOutput) is swappable, e.g. by tests that inject a failure.
 A failure of any kind leaves the capture stored, marked failed, with its error. Every run adds
 a result version with its own artefacts; older versions keep theirs.
+
+Runs hold leases. A claim is one conditional UPDATE (exact on SQLite, whose writers take turns,
+and on PostgreSQL, which re-checks the condition on the row it locked): it takes a queued
+capture, or one whose lease ended, and records who holds it (`claimed_by`) and until when
+(`lease_until`); a heartbeat renews the lease while the run lasts. A run that dies stops
+renewing, and the capture is claimed again once the lease ends (`reclaim()` puts it back in the
+queue; `process_queued()` takes it). A `done` or `failed` capture is never claimed again except
+by an explicit reprocess (`again=True`). A run stores its result only while it still holds the
+lease, so a run that lost its lease (e.g. paused past it) cannot store a second result.
+Concurrent runs are bounded by a semaphore (`slot()`), sized from the memory one run needs.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+import socket
+import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta
 
 import cv2
 import numpy as np
-from sqlalchemy import func, or_, select, update
+from sqlalchemy import and_, func, or_, select, true, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from core.errors import Conflict, FoodvolError, InvalidInput, NotFound
@@ -34,9 +48,9 @@ from server.pipeline.result import PIPELINE_VERSION, PipelineOutput
 
 log = logging.getLogger(__name__)
 
-# No pipeline run takes anywhere near this long; a capture stuck in "processing" for longer
-# belongs to a process that died.
-STALE_PROCESSING_S = 600
+# A run renews its lease every third of it, so a lease ends only when its holder stopped
+# (killed, frozen) for a whole lease.
+DEFAULT_LEASE_S = 60.0
 PipelineFn = Callable[[CaptureInputs], PipelineOutput]
 # Label images compress well and are read rarely: a fast PNG level keeps the store cheap.
 _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
@@ -104,15 +118,36 @@ def encode_artefacts(output: PipelineOutput) -> dict[str, bytes]:
 
 
 class Processor:
-    """Runs stored captures through the pipeline. Thread-safe; one per app."""
+    """Runs stored captures through the pipeline. Thread-safe; one per app or worker.
+
+    lease_s : how long a claim lasts unrenewed; max_runs : pipeline runs at once in this process.
+    """
 
     def __init__(
-        self, session_factory: sessionmaker[Session], blobs: BlobStore, pipeline: PipelineFn, limits: Limits = Limits()
+        self,
+        session_factory: sessionmaker[Session],
+        blobs: BlobStore,
+        pipeline: PipelineFn,
+        limits: Limits = Limits(),
+        *,
+        lease_s: float = DEFAULT_LEASE_S,
+        max_runs: int = 1,
     ) -> None:
         self.session_factory = session_factory
         self.blobs = blobs
         self.pipeline = pipeline
         self.limits = limits
+        self.lease_s = float(lease_s)
+        self.max_runs = max_runs
+        self._runs = threading.BoundedSemaphore(max_runs)
+        # Names this process in claimed_by; each claim adds its own run id.
+        self.holder = f"{socket.gethostname()[:30]}:{os.getpid()}"
+
+    @contextmanager
+    def slot(self) -> Iterator[None]:
+        """One of the max_runs places for a decode or pipeline run (waits for one)."""
+        with self._runs:
+            yield
 
     def load_inputs(self, session: Session, capture: Capture) -> CaptureInputs:
         """Decode a stored capture from its verified blobs (the decode stage, as at ingest)."""
@@ -121,82 +156,203 @@ class Processor:
         reference = resolve_reference(session, meta, capture.study_id)
         return decode_capture(meta, parts, limits=self.limits, reference=reference)
 
-    def process(self, capture_pk: str, inputs: CaptureInputs | None = None, decode_ms: float | None = None) -> str:
-        """queued/done/failed -> processing -> done | failed. Returns the final status.
+    def process(
+        self,
+        capture_pk: str,
+        inputs: CaptureInputs | None = None,
+        decode_ms: float | None = None,
+        *,
+        again: bool = False,
+    ) -> str:
+        """Claim the capture and run it: queued (or lease ended) -> processing -> done | failed.
+        Returns the capture's status afterwards.
 
         inputs : the capture already decoded (by the ingest, which took decode_ms), else
-        decoded from its blobs. Conflict if another run of this capture is in progress.
+        decoded from its blobs. again : also run a done or failed capture (a reprocess);
+        without it such a capture is left as it is and its status returned. Conflict if a run
+        of this capture holds a live lease; NotFound if there is no such capture.
         """
-        self._claim(capture_pk)
-        timings: dict[str, float] = {} if decode_ms is None else {"decode": decode_ms}
-        try:
-            if inputs is None:
-                t0 = time.perf_counter()
-                with self.session_factory() as session:
-                    inputs = self.load_inputs(session, session.get(Capture, capture_pk))
-                timings["decode"] = (time.perf_counter() - t0) * 1000.0
-            output = self.pipeline(inputs)
-            timings.update(output.timings_ms)
-            self._store_success(capture_pk, output, timings)
-            log.info(
-                "capture %s done: %d items, %s",
-                capture_pk,
-                len(output.items),
-                ", ".join(f"{k} {v:.0f} ms" for k, v in timings.items()),
-            )
-            return "done"
-        except Exception as exc:  # any failure: keep the capture, record why
-            if isinstance(exc, FoodvolError):
-                code, message = exc.code, exc.message
-                log.warning("capture %s failed: %s: %s", capture_pk, code, message)
-            else:
-                code, message = "internal_error", f"{type(exc).__name__}: {exc}"
-                log.exception("capture %s failed with an unexpected error", capture_pk)
-            self._store_failure(capture_pk, code, message, timings)
-            return "failed"
+        with self.slot():
+            run = self._claim(capture_pk, again=again)
+            if run is None:
+                return self._status(capture_pk)
+            return self._run(capture_pk, run, inputs, decode_ms)
 
-    def _claim(self, capture_pk: str) -> None:
-        now = datetime.now(UTC)
+    def _status(self, capture_pk: str) -> str:
         with self.session_factory() as session:
-            # A run that has been "processing" for longer than STALE_PROCESSING_S died with its
-            # process (a crash mid-run); it may be claimed again.
-            claimable = or_(
-                Capture.status != "processing", Capture.updated_at < now - timedelta(seconds=STALE_PROCESSING_S)
-            )
+            return session.scalar(select(Capture.status).where(Capture.id == capture_pk))
+
+    def _run(self, capture_pk: str, run: str, inputs: CaptureInputs | None, decode_ms: float | None) -> str:
+        timings: dict[str, float] = {} if decode_ms is None else {"decode": decode_ms}
+        with self._heartbeat(capture_pk, run):
+            try:
+                if inputs is None:
+                    t0 = time.perf_counter()
+                    with self.session_factory() as session:
+                        inputs = self.load_inputs(session, session.get(Capture, capture_pk))
+                    timings["decode"] = (time.perf_counter() - t0) * 1000.0
+                output = self.pipeline(inputs)
+                inputs = None  # the arrays may go before the result is encoded
+                timings.update(output.timings_ms)
+                if not self._store_success(capture_pk, run, output, timings):
+                    return self._status(capture_pk)
+                log.info(
+                    "capture %s done: %d items, %s",
+                    capture_pk,
+                    len(output.items),
+                    ", ".join(f"{k} {v:.0f} ms" for k, v in timings.items()),
+                )
+                return "done"
+            except Exception as exc:  # any failure: keep the capture, record why
+                if isinstance(exc, FoodvolError):
+                    code, message = exc.code, exc.message
+                    log.warning("capture %s failed: %s: %s", capture_pk, code, message)
+                else:
+                    code, message = "internal_error", f"{type(exc).__name__}: {exc}"
+                    log.exception("capture %s failed with an unexpected error", capture_pk)
+                if not self._store_failure(capture_pk, run, code, message, timings):
+                    return self._status(capture_pk)
+                return "failed"
+
+    def _lease_ended(self, now: datetime):
+        return and_(Capture.status == "processing", or_(Capture.lease_until.is_(None), Capture.lease_until < now))
+
+    def _claim(self, capture_pk: str, *, again: bool = False, strict: bool = True) -> str | None:
+        """Take the capture with one conditional UPDATE; returns the run's claimed_by, or None
+        for a done/failed capture (without `again`). strict: Conflict/NotFound when another run
+        holds it or it does not exist; otherwise None for those too."""
+        now = datetime.now(UTC)
+        run = f"{self.holder}/{uuid.uuid4().hex[:12]}"
+        claimable = or_(Capture.status == "queued", self._lease_ended(now))
+        if again:
+            claimable = or_(claimable, Capture.status.in_(("done", "failed")))
+        with self.session_factory() as session:
             claimed = session.execute(
-                update(Capture).where(Capture.id == capture_pk, claimable).values(status="processing", updated_at=now)
+                update(Capture)
+                .where(Capture.id == capture_pk, claimable)
+                .values(
+                    status="processing",
+                    claimed_by=run,
+                    lease_until=now + timedelta(seconds=self.lease_s),
+                    updated_at=now,
+                )
             )
             session.commit()
-            if claimed.rowcount != 1:
-                if session.get(Capture, capture_pk) is None:
-                    raise NotFound(f"no capture with id {capture_pk!r}")
-                raise Conflict("this capture is being processed right now: wait for it to finish, then retry")
+            if claimed.rowcount == 1:
+                return run
+            status = session.scalar(select(Capture.status).where(Capture.id == capture_pk))
+        if status is None and strict:
+            raise NotFound(f"no capture with id {capture_pk!r}")
+        if status == "processing" and strict:
+            raise Conflict("this capture is being processed right now: wait for it to finish, then retry")
+        return None
 
-    def process_queued(self, limit: int = 100) -> int:
-        """Process up to `limit` queued captures, oldest first (the worker loop's step).
-        Returns how many were taken; one claimed by another worker meanwhile is skipped."""
+    @contextmanager
+    def _heartbeat(self, capture_pk: str, run: str) -> Iterator[None]:
+        """Renew the run's lease every third of it until the block ends."""
+        stop = threading.Event()
+
+        def renew() -> None:
+            while not stop.wait(self.lease_s / 3.0):
+                try:
+                    with self.session_factory() as session:
+                        renewed = session.execute(
+                            update(Capture)
+                            .where(Capture.id == capture_pk, Capture.claimed_by == run, Capture.status == "processing")
+                            .values(lease_until=datetime.now(UTC) + timedelta(seconds=self.lease_s))
+                        )
+                        session.commit()
+                    if renewed.rowcount != 1:
+                        log.warning(
+                            "capture %s: the lease of run %s was taken over; its result will be dropped",
+                            capture_pk,
+                            run,
+                        )
+                        return
+                except Exception:  # a database hiccup: the next beat tries again
+                    log.exception("capture %s: could not renew the lease", capture_pk)
+
+        beat = threading.Thread(target=renew, name=f"lease-{capture_pk[:8]}", daemon=True)
+        beat.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            beat.join()
+
+    def _hold(self, session: Session, capture_pk: str, run: str) -> Capture | None:
+        """Inside a store transaction: the capture if `run` still holds it. The UPDATE locks the
+        row (PostgreSQL) or the database (SQLite) until commit, so no claim can slip between
+        this check and the commit."""
+        held = session.execute(
+            update(Capture)
+            .where(Capture.id == capture_pk, Capture.claimed_by == run, Capture.status == "processing")
+            .values(updated_at=datetime.now(UTC))
+        )
+        if held.rowcount != 1:
+            session.rollback()
+            log.warning("capture %s: run %s lost its lease before storing; its result is dropped", capture_pk, run)
+            return None
+        return session.get(Capture, capture_pk, populate_existing=True)
+
+    def reclaim(self) -> int:
+        """Put every capture whose lease ended back in the queue (at start-up and
+        periodically). Returns how many."""
+        now = datetime.now(UTC)
         with self.session_factory() as session:
-            pks = session.scalars(
-                select(Capture.id).where(Capture.status == "queued").order_by(Capture.received_at).limit(limit)
-            ).all()
+            reclaimed = session.execute(
+                update(Capture)
+                .where(self._lease_ended(now))
+                .values(status="queued", claimed_by=None, lease_until=None, updated_at=now)
+            )
+            session.commit()
+        if reclaimed.rowcount:
+            log.warning("reclaimed %d captures whose run died (lease ended)", reclaimed.rowcount)
+        return reclaimed.rowcount
+
+    def process_queued(self, limit: int = 100, *, older_than_s: float = 0.0) -> int:
+        """Run up to `limit` claimable captures (queued, or lease ended), oldest first, one
+        claim at a time: the worker loop's step. older_than_s: only captures received that
+        long ago (the in-process sweep leaves fresh ones to the request that stored them).
+        Returns how many this call ran; one another worker claimed first is skipped."""
         taken = 0
-        for pk in pks:
-            try:
-                self.process(pk)
-                taken += 1
-            except Conflict:
-                continue
+        skipped: set[str] = set()
+        while taken < limit:
+            now = datetime.now(UTC)
+            with self.session_factory() as session:
+                pk = session.scalar(
+                    select(Capture.id)
+                    .where(
+                        or_(Capture.status == "queued", self._lease_ended(now)),
+                        Capture.received_at <= now - timedelta(seconds=older_than_s),
+                        Capture.id.not_in(skipped) if skipped else true(),
+                    )
+                    .order_by(Capture.received_at)
+                    .limit(1)
+                )
+            if pk is None:
+                return taken
+            with self.slot():
+                run = self._claim(pk, strict=False)
+                if run is None:
+                    skipped.add(pk)
+                    continue
+                self._run(pk, run, None, None)
+            taken += 1
         return taken
 
     def _next_version(self, session: Session, capture_pk: str) -> int:
         current = session.scalar(select(func.max(Result.version)).where(Result.capture_pk == capture_pk))
         return (current or 0) + 1
 
-    def _store_success(self, capture_pk: str, output: PipelineOutput, timings: dict[str, float]) -> None:
+    def _store_success(self, capture_pk: str, run: str, output: PipelineOutput, timings: dict[str, float]) -> bool:
+        """Store the run's result if it still holds the lease; False if it lost it."""
         t0 = time.perf_counter()
         stored = {kind: (self.blobs.put(data), len(data)) for kind, data in encode_artefacts(output).items()}
         with self.session_factory() as session:
-            capture = session.get(Capture, capture_pk)
+            capture = self._hold(session, capture_pk, run)
+            if capture is None:
+                return False
             body = _clean(output.result_body())
             body["items"] = [{**item, "item_id": str(uuid.uuid4())} for item in body["items"]]
             result = Result(
@@ -232,13 +388,17 @@ class Processor:
             result.timings_ms = _clean(timings)
             capture.status = "done"
             capture.error_code = capture.error_message = None
+            capture.claimed_by = capture.lease_until = None
             capture.current_result_id = result.id
             on_new_result(session, capture, result)  # corrections that still apply carry over
             session.commit()
+        return True
 
-    def _store_failure(self, capture_pk: str, code: str, message: str, timings: dict[str, float]) -> None:
+    def _store_failure(self, capture_pk: str, run: str, code: str, message: str, timings: dict[str, float]) -> bool:
         with self.session_factory() as session:
-            capture = session.get(Capture, capture_pk)
+            capture = self._hold(session, capture_pk, run)
+            if capture is None:
+                return False
             session.add(
                 Result(
                     capture_pk=capture_pk,
@@ -252,7 +412,9 @@ class Processor:
             )
             capture.status = "failed"
             capture.error_code, capture.error_message = code, message
+            capture.claimed_by = capture.lease_until = None
             session.commit()
+        return True
 
     def artefact(self, result: Result | None, kind: str) -> bytes | None:
         """The bytes of one artefact of a result version, or None."""

@@ -12,6 +12,7 @@ import csv
 import hashlib
 import io
 import json
+import re
 from collections.abc import Iterator
 from datetime import datetime
 
@@ -41,6 +42,10 @@ class Filters:
         if principal.role == "researcher":
             if study_id is not None and study_id != principal.study_id:
                 raise Forbidden(f"this researcher token reads study {principal.study_id!r} only, not {study_id!r}")
+            study_id = principal.study_id
+        if principal.role == "device":  # its own (study, device) pair, never the device id alone
+            if study_id is not None and study_id != principal.study_id:
+                raise Forbidden(f"this device token reads study {principal.study_id!r} only, not {study_id!r}")
             study_id = principal.study_id
         self.device_id = principal.device_id if principal.role == "device" else None
         self.study_id, self.participant_id = study_id, participant_id
@@ -123,15 +128,25 @@ def row_out(item: ResultItem, capture: Capture, result: Result) -> dict:
     }
 
 
+# OWASP's CSV injection rule: a cell a spreadsheet could read as a formula starts with one of
+# these, possibly after blanks (which spreadsheets skip) or as a full-width variant (which
+# some normalise); ; and | separate formulas or commands in some importers.
+_FORMULA_START = frozenset("=+-@\t\r\n;|\uff1d\uff0b\uff0d\uff20")
+_NUMBER = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
+
+
 def csv_cell(value) -> str:
     if value is None:
         return ""
     if isinstance(value, datetime):
         return value.isoformat()
     text = str(value)
-    # Spreadsheet formula injection: a client-supplied label must not run as a formula.
-    if isinstance(value, str) and text[:1] in ("=", "+", "-", "@", "\t", "\r"):
-        return "'" + text
+    # Spreadsheet formula injection: a client-supplied text must not run as a formula. A plain
+    # number (an id such as -17) cannot, and stays as it is.
+    if isinstance(value, str) and not _NUMBER.fullmatch(text):
+        head = text.lstrip(" \u00a0\u3000\ufeff\u2000\u2001\u2002\u2003\u2009\u200b")
+        if text[:1] in _FORMULA_START or head[:1] in _FORMULA_START:
+            return "'" + text
     return text
 
 

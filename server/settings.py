@@ -6,6 +6,7 @@
     FOODVOL_STUDY_TIMEZONE the time zone of the days in /v1/intake (UTC)
 
 Limits and thresholds below can be set the same way, e.g. FOODVOL_MAX_BODY_BYTES.
+docs/hardening.md says how the limits, leases and timeouts were chosen.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from core.metadata import ITEMS_CEILING
 from server.pipeline.decode import Limits
 from server.pipeline.segment import DEFAULT_MIN_AREA_PX
+from server.pipeline.working import DEFAULT_WORKING_PIXELS
 
 
 class Settings(BaseSettings):
@@ -35,6 +37,31 @@ class Settings(BaseSettings):
     max_depth_pixels: int = Field(default=Limits.max_depth_pixels, gt=0)
     max_items: int = Field(default=Limits.max_items, gt=0, le=ITEMS_CEILING)
     max_page_size: int = Field(default=1000, gt=0)
+    # The rgb is measured downscaled to at most this many pixels (the upload is stored whole).
+    working_pixels: int = Field(default=DEFAULT_WORKING_PIXELS, ge=64 * 64)
+    # Peak memory of one pipeline run of the worst accepted capture (measured by
+    # tests/server/test_memory.py); pipeline runs at once = the memory budget / this, unless
+    # max_runs says otherwise.
+    run_memory_mb: int = Field(default=1024, gt=0)
+    memory_budget_fraction: float = Field(default=0.5, gt=0, le=1.0)
+    max_runs: int | None = Field(default=None, gt=0)
+
+    # Leases of processing runs, and how often expired ones are reclaimed.
+    lease_s: float = Field(default=60.0, gt=0)
+    reclaim_interval_s: float = Field(default=15.0, gt=0)
+    # A stored blob that no row references is deleted after this long (a crash between
+    # writing a blob and committing its row leaves one).
+    orphan_blob_grace_s: float = Field(default=3600.0, ge=0)
+
+    # Failed authentication from one client address: this many within the window -> 429.
+    auth_max_failures: int = Field(default=20, gt=0)
+    auth_window_s: float = Field(default=60.0, gt=0)
+    # A client must send its request headers within header_timeout_s, and its body within
+    # body_timeout_s, with no pause longer than body_idle_timeout_s (a slow client cannot
+    # hold a connection or a worker slot).
+    header_timeout_s: float = Field(default=10.0, gt=0)
+    body_timeout_s: float = Field(default=120.0, gt=0)
+    body_idle_timeout_s: float = Field(default=20.0, gt=0)
 
     # Segmenter post-processing.
     # None: the model's own (its ONNX metadata `score_threshold`), else 0.5.
@@ -56,8 +83,19 @@ class Settings(BaseSettings):
     @property
     def limits(self) -> Limits:
         return Limits(
-            max_image_pixels=self.max_image_pixels, max_depth_pixels=self.max_depth_pixels, max_items=self.max_items
+            max_image_pixels=self.max_image_pixels,
+            max_depth_pixels=self.max_depth_pixels,
+            max_items=self.max_items,
+            working_pixels=self.working_pixels,
         )
+
+    def pipeline_runs(self) -> int:
+        """How many pipeline runs this process allows at once."""
+        from server.capacity import runs_that_fit
+
+        if self.max_runs is not None:
+            return self.max_runs
+        return runs_that_fit(self.run_memory_mb * 1024 * 1024, self.memory_budget_fraction)
 
     @property
     def blob_dir(self) -> Path:

@@ -91,7 +91,7 @@ def list_result_versions(id: str, session: SessionDep, principal: PrincipalDep):
 def reprocess_capture(id: str, session: SessionDep, principal: ResearcherDep, processor: ProcessorDep):
     """Run the pipeline again; the new result becomes a new version, the old ones are kept."""
     capture = _readable_capture(session, principal, id)
-    processor.process(capture.id)
+    processor.process(capture.id, again=True)
     session.expire_all()
     return capture_out(session.get(Capture, capture.id))
 

@@ -17,7 +17,7 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session, sessionmaker
 
-from core.errors import Forbidden, InvalidInput
+from core.errors import Forbidden, InvalidInput, Unauthorized
 from server.auth import Principal, authenticate
 from server.blobs import BlobStore
 from server.processing import Processor
@@ -63,8 +63,17 @@ def get_principal(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> Principal:
-    with request.app.state.session_factory() as session:
-        return authenticate(session, request.headers.get("authorization"))
+    authorization = request.headers.get("authorization")
+    throttle = request.app.state.auth_throttle
+    client = request.client.host if request.client else "unknown"
+    throttle.check(client)
+    try:
+        with request.app.state.session_factory() as session:
+            return authenticate(session, authorization)
+    except Unauthorized:
+        if authorization:  # a token was presented and refused: a guess, or a revoked/expired one
+            throttle.failed(client)
+        raise
 
 
 PrincipalDep = Annotated[Principal, Depends(get_principal)]

@@ -13,6 +13,7 @@ _DESCRIPTIONS = {
     413: "body or image too large",
     415: "unsupported media type",
     422: "invalid or inconsistent input",
+    429: "too many failed authentications from this client (see Retry-After)",
     501: "not available in this build",
 }
 

@@ -54,13 +54,17 @@ class ApiToken(Base):
     device_id: Mapped[str | None] = mapped_column(String(128))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # None: the token lasts until it is revoked.
+    expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
 
 class Capture(Base):
     __tablename__ = "captures"
     __table_args__ = (
-        UniqueConstraint("device_id", "capture_id", name="uq_captures_device_capture"),
+        # The idempotency key: one device id enrolled in two studies keeps two namespaces.
+        UniqueConstraint("study_id", "device_id", "capture_id", name="uq_captures_study_device_capture"),
         Index("ix_captures_study_sort", "study_id", "sort_at"),
+        Index("ix_captures_status_received", "status", "received_at"),
         Index("ix_captures_meal", "meal_id"),
         Index("ix_captures_participant_sort", "participant_id", "sort_at"),
     )
@@ -90,6 +94,10 @@ class Capture(Base):
     # exactly it again (API.md), even after a reprocess has made a newer result current.
     first_response_json: Mapped[dict | None] = mapped_column(JSON)
     first_response_status: Mapped[int | None] = mapped_column(Integer)
+    # The lease of a run in progress (status "processing"): which process holds it and until
+    # when. A lease that ends unrenewed belongs to a run that died; the capture is claimed again.
+    claimed_by: Mapped[str | None] = mapped_column(String(64))
+    lease_until: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
     blobs: Mapped[list[CaptureBlob]] = relationship(
         back_populates="capture", cascade="all, delete-orphan", lazy="selectin"

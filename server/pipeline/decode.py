@@ -24,11 +24,17 @@ from core.camera import Intrinsics
 from core.errors import DecodeError, InvalidInput, PayloadTooLarge, UnsupportedMediaType
 from core.metadata import CaptureMetadata, IntrinsicsIn
 from server.pipeline.inputs import CaptureInputs, ItemHint, Reference, StereoPair
+from server.pipeline.working import DEFAULT_WORKING_PIXELS, to_working
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
 DEPTH_BYTES_PER_PIXEL = {"raw_u16le_mm": 2, "raw_depth16": 2, "raw_f32le_m": 4}
-DEFAULT_MAX_IMAGE_PIXELS = 50_000_000
+# A phone's main camera: 12 MP (4032 x 3024). The pipeline works at a bounded working
+# resolution whatever the upload (server.pipeline.working), so more pixels would only cost
+# decoding memory.
+DEFAULT_MAX_IMAGE_PIXELS = 4032 * 3024
+# The finest phone depth is a 640 x 480 time-of-flight map; the per-item stages scale with it.
+DEFAULT_MAX_DEPTH_PIXELS = 640 * 480
 
 # The multipart parts of POST /v1/captures besides `metadata` (API.md), and what each holds.
 PARTS: dict[str, str] = {
@@ -43,11 +49,13 @@ PARTS: dict[str, str] = {
 
 @dataclass(frozen=True)
 class Limits:
-    """What one capture may hold (the server's settings set them: FOODVOL_MAX_*)."""
+    """What one capture may hold (the server's settings set them: FOODVOL_MAX_*), and the
+    working resolution it is measured at (FOODVOL_WORKING_PIXELS)."""
 
     max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
-    max_depth_pixels: int = 4096 * 4096
-    max_items: int = 64
+    max_depth_pixels: int = DEFAULT_MAX_DEPTH_PIXELS
+    max_items: int = 32
+    working_pixels: int = DEFAULT_WORKING_PIXELS
 
 
 def image_format(data: bytes) -> str | None:
@@ -191,7 +199,13 @@ def decode_masks(
 
 
 def decode_depth(
-    data: bytes, *, encoding: str, width: int, height: int, scale_m: float = 0.001, max_pixels: int = 4096 * 4096
+    data: bytes,
+    *,
+    encoding: str,
+    width: int,
+    height: int,
+    scale_m: float = 0.001,
+    max_pixels: int = DEFAULT_MAX_DEPTH_PIXELS,
 ) -> np.ndarray:
     """Depth bytes -> (h, w) float32 metres along the optical axis (Z), 0 = missing.
 
@@ -202,7 +216,8 @@ def decode_depth(
     """
     if width * height > max_pixels:
         raise PayloadTooLarge(
-            f"depth {width}x{height} exceeds the limit of {max_pixels} pixels", code="too_many_pixels"
+            f"depth {width}x{height} exceeds the limit of {max_pixels} pixels: send the sensor's own depth map",
+            code="too_many_pixels",
         )
     if encoding == "png16_mm":
         _check_image(
@@ -347,7 +362,8 @@ def decode_capture(
     limits: Limits = Limits(),
     reference: Reference | None = None,
 ) -> CaptureInputs:
-    """Validate and decode one capture: the decode stage.
+    """Validate and decode one capture: the decode stage. Returns it at the working
+    resolution (limits.working_pixels, server.pipeline.working).
 
     parts : multipart part name -> bytes (the names of PARTS); unknown names are rejected.
     reference : the resolved reference (e.g. with a bowl profile); default from metadata.
@@ -366,6 +382,12 @@ def decode_capture(
         )
     check_parts(metadata, parts)
     rgb_size = (metadata.rgb.width, metadata.rgb.height)
+    if rgb_size[0] * rgb_size[1] > max_image_pixels:
+        raise PayloadTooLarge(
+            f"metadata.rgb declares {rgb_size[0]}x{rgb_size[1]} = {rgb_size[0] * rgb_size[1]} pixels, more than the "
+            f"limit of {max_image_pixels} (a 12 MP phone photo): downscale it (and its intrinsics) before uploading",
+            code="too_many_pixels",
+        )
     rgb = decode_rgb(parts["rgb"], expect=rgb_size, max_pixels=max_image_pixels)
     rgb_intrinsics = _intrinsics(metadata.rgb.intrinsics, *rgb_size)
 
@@ -420,7 +442,7 @@ def decode_capture(
     if reference is None:
         ref = metadata.reference
         reference = Reference(type=ref.type, diameter_mm=ref.diameter_mm, bowl_id=ref.bowl_id)
-    return CaptureInputs(
+    decoded = CaptureInputs(
         rgb=rgb,
         rgb_intrinsics=rgb_intrinsics,
         depth_m=depth_m,
@@ -434,6 +456,7 @@ def decode_capture(
         gravity=tuple(metadata.gravity) if metadata.gravity else None,
         bowl_observation=_bowl_observation(metadata),
     )
+    return to_working(decoded, limits.working_pixels)
 
 
 def _bowl_observation(metadata: CaptureMetadata) -> tuple[np.ndarray, np.ndarray] | None:

@@ -60,9 +60,15 @@ class Api:
 def api(backend, tmp_path_factory) -> Iterator[Api]:
     tmp = tmp_path_factory.mktemp(f"foodvol-{backend}")
     with database_url(backend, tmp) as url:
-        # A 2 MB body limit keeps the 413 tests small; the synthetic captures are ~60 kB.
+        # A 2 MB body limit keeps the 413 tests small; the synthetic captures are ~60 kB. Every
+        # test client shares one address, so the failed-authentication throttle (tested with
+        # its defaults in test_hardening.py) is set beyond what the 401 tests add up to.
         settings = Settings(
-            data_dir=tmp, database_url=url, model_path=tmp / "no-model.onnx", max_body_bytes=2 * 1024 * 1024
+            data_dir=tmp,
+            database_url=url,
+            model_path=tmp / "no-model.onnx",
+            max_body_bytes=2 * 1024 * 1024,
+            auth_max_failures=10_000,
         )
         app = create_app(settings)
         with TestClient(app) as client:

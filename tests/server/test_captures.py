@@ -213,7 +213,9 @@ def test_reprocess_keeps_old_versions(api, ids, device):
 
 def test_access_control_on_capture_routes(api, ids, device):
     cid = post(api, capture_for(ids, seed=10), device).json()["id"]
-    other_device = api.token("device", device=ids["device"] + "-other")
+    other_device = api.token("device", study=ids["study"], device=ids["device"] + "-other")
+    # The same device id enrolled in another study is another identity: it reads nothing here.
+    borrowed = api.token("device", study=ids["study"] + "-other", device=ids["device"])
     other_study = api.token("researcher", study=ids["study"] + "-other")
     own_study = api.token("researcher", study=ids["study"])
     for path in ("", "/depth.png", "/overlay.png", "/results"):
@@ -222,6 +224,7 @@ def test_access_control_on_capture_routes(api, ids, device):
         assert_error(api.client.get(url, headers={"Authorization": "Bearer fv_not-a-token"}), 401)
         assert_error(api.client.get(url, headers={"Authorization": "Basic abc"}), 401)
         assert_error(api.client.get(url, headers=other_device), 403, "forbidden")
+        assert_error(api.client.get(url, headers=borrowed), 403, "forbidden")
         assert_error(api.client.get(url, headers=other_study), 403, "forbidden")
         assert api.client.get(url, headers=own_study).status_code == 200
         assert_error(api.client.get(f"/v1/captures/no-such-id{path}", headers=own_study), 404, "not_found")
@@ -422,28 +425,30 @@ def test_body_over_the_limit_is_413(api, ids, device):
     assert n_captures(api, ids["device"]) == 0
 
 
-def test_reprocess_while_processing_is_409_until_stale(api, ids, device):
+def test_reprocess_while_processing_is_409_until_its_lease_ends(api, ids, device):
     from datetime import datetime, timedelta
 
     from sqlalchemy import update
 
-    from server.processing import STALE_PROCESSING_S
-
     cid = post(api, capture_for(ids, seed=30), device).json()["id"]
     admin = api.token("admin")
 
-    def mark_processing(age_s: float):
+    def mark_processing(lease_left_s: float):
         with api.app.state.session_factory() as s:
             s.execute(
                 update(Capture)
                 .where(Capture.id == cid)
-                .values(status="processing", updated_at=datetime.now(UTC) - timedelta(seconds=age_s))
+                .values(
+                    status="processing",
+                    claimed_by="another-host:1/run",
+                    lease_until=datetime.now(UTC) + timedelta(seconds=lease_left_s),
+                )
             )
             s.commit()
 
-    mark_processing(1)
+    mark_processing(60)
     assert_error(api.client.post(f"/v1/captures/{cid}/reprocess", headers=admin), 409, "conflict")
-    mark_processing(STALE_PROCESSING_S + 60)  # its worker died long ago
+    mark_processing(-1)  # its holder stopped renewing: it died
     r = api.client.post(f"/v1/captures/{cid}/reprocess", headers=admin)
     assert r.status_code == 200 and r.json()["status"] == "done"
 
