@@ -30,7 +30,8 @@ ARKIT_DEPTH_SIZE = (256, 192)  # ARKit sceneDepth, same 4:3 view as the camera
 SENSORS = ("arcore", "arkit", "realsense")
 ARCORE_ENCODINGS = ("png16_mm", "raw_u16le_mm", "raw_depth16")
 GRAVITY_NOISE_MS2 = 0.03  # accelerometer noise of a phone at rest, per axis (m/s^2)
-_EPOCH = datetime(2026, 12, 1, 12, 0, tzinfo=UTC)
+# A month that has passed: a server refuses a captured_at in its future (core.metadata.CLOCK_SKEW).
+_EPOCH = datetime(2026, 11, 1, 12, 0, tzinfo=UTC)
 
 
 @dataclass

@@ -153,30 +153,33 @@ def test_masks():
     assert exc.value.code == "too_many_items"
 
 
+# The smallest capture the metadata allows (core.metadata.MIN_SIDE_PX).
+MW, MH = 64, 64
+CAMERA = {"fx": 60.0, "fy": 60.0, "cx": 31.5, "cy": 31.5}
+
+
 def _meta(**depth):
     return CaptureMetadata.model_validate(
         {
             "device_id": "d",
-            "rgb": {"width": W, "height": H, "intrinsics": {"fx": 10, "fy": 10, "cx": 8, "cy": 4}},
-            "depth": {"width": W, "height": H, "encoding": "raw_u16le_mm", **depth},
+            "rgb": {"width": MW, "height": MH, "intrinsics": CAMERA},
+            "depth": {"width": MW, "height": MH, "encoding": "raw_u16le_mm", **depth},
         }
     )
 
 
-def test_decode_capture_requires_depth_intrinsics(depth_mm):
-    rgb = cv2.imencode(".png", np.zeros((H, W, 3), np.uint8))[1].tobytes()
+def test_decode_capture_requires_depth_intrinsics():
+    depth_mm = np.random.default_rng(3).integers(200, 1200, size=(MH, MW)).astype(np.uint16)
+    rgb = cv2.imencode(".png", np.zeros((MH, MW, 3), np.uint8))[1].tobytes()
     parts = {"rgb": rgb, "depth": depth_mm.astype("<u2").tobytes()}
     with pytest.raises(InvalidInput, match="never guesses") as exc:
         decode_capture(_meta(), parts)
     assert exc.value.code == "missing_depth_intrinsics"
-    inputs = decode_capture(_meta(intrinsics={"fx": 12.0, "fy": 12.0, "cx": 7.5, "cy": 4.0}), parts)
-    assert inputs.depth_intrinsics.fx == 12.0 and inputs.depth_intrinsics.width == W
+    inputs = decode_capture(_meta(intrinsics=CAMERA), parts)
+    assert inputs.depth_intrinsics.fx == 60.0 and inputs.depth_intrinsics.width == MW
     np.testing.assert_allclose(inputs.depth_m, depth_mm / 1000.0, atol=1e-6)
     with pytest.raises(InvalidInput, match="stereo"):
-        decode_capture(
-            _meta(intrinsics={"fx": 12.0, "fy": 12.0, "cx": 7.5, "cy": 4.0}),
-            {"rgb": rgb, "depth": parts["depth"], "stereo_left": rgb},
-        )
+        decode_capture(_meta(intrinsics=CAMERA), {"rgb": rgb, "depth": parts["depth"], "stereo_left": rgb})
 
 
 def test_depth_png_round_trip(depth_mm):

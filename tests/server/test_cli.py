@@ -60,8 +60,38 @@ def test_worker_processes_what_the_server_queued(tmp_path, monkeypatch):
     app = create_app()
     with TestClient(app) as client:
         with app.state.session_factory() as s:
-            headers = {"Authorization": f"Bearer {create_token(s, 'device', device_id='dev-1')}"}
+            headers = {"Authorization": f"Bearer {create_token(s, 'device', study_id='s-1', device_id='dev-1')}"}
         r = client.post("/v1/captures", files=make_box_capture(50).multipart(), headers=headers)
         assert r.status_code == 202
         assert main(["worker", "--once"]) == 0
         assert client.get(f"/v1/captures/{r.json()['id']}", headers=headers).json()["status"] == "done"
+
+
+def test_device_tokens_need_a_study_and_tokens_can_end(tmp_path, capsys, monkeypatch):
+    """`token create` refuses a device token without --study; `--expires-in` sets an expiry;
+    `token list` shows working tokens (never the token), `token revoke` ends one at once."""
+    from core.errors import Unauthorized
+
+    monkeypatch.setenv("FOODVOL_DATA_DIR", str(tmp_path))
+    assert main(["token", "create", "--role", "device", "--device", "phone-7"]) == 2
+    assert "--study" in capsys.readouterr().err
+    assert main(["token", "create", "--role", "researcher", "--study", "s-9", "--expires-in", "12h"]) == 0
+    token = capsys.readouterr().out.strip()
+    assert main(["token", "list"]) == 0
+    listing = capsys.readouterr().out.splitlines()
+    assert len(listing) == 2 and token not in "\n".join(listing)
+    token_id, role, study, _, _, expires, state = listing[1].split("\t")
+    assert (role, study, state) == ("researcher", "s-9", "active") and expires != "-"
+    assert main(["token", "revoke", token_id]) == 0
+    capsys.readouterr()
+    engine = make_engine(Settings(data_dir=tmp_path).resolved_database_url())
+    with make_session_factory(engine)() as session:
+        try:
+            authenticate(session, f"Bearer {token}")
+            raise AssertionError("a revoked token was accepted")
+        except Unauthorized as exc:
+            assert "revoked" in exc.message
+    engine.dispose()
+    assert main(["token", "list"]) == 0 and token_id not in capsys.readouterr().out
+    assert main(["token", "list", "--all"]) == 0 and "revoked" in capsys.readouterr().out
+    assert main(["token", "revoke", "no-such-id"]) == 2
