@@ -39,10 +39,10 @@ class Settings(BaseSettings):
     max_page_size: int = Field(default=1000, gt=0)
     # The rgb is measured downscaled to at most this many pixels (the upload is stored whole).
     working_pixels: int = Field(default=DEFAULT_WORKING_PIXELS, ge=64 * 64)
-    # Peak memory of one pipeline run of the worst accepted capture (measured by
-    # tests/server/test_memory.py); pipeline runs at once = the memory budget / this, unless
-    # max_runs says otherwise.
-    run_memory_mb: int = Field(default=1024, gt=0)
+    # What one pipeline run of the worst accepted capture adds to the process's memory, as a
+    # bound (tests/server/test_memory.py keeps it true; docs/hardening.md has the figure);
+    # pipeline runs at once = the memory budget / this, unless max_runs says otherwise.
+    run_memory_mb: int = Field(default=512, gt=0)
     memory_budget_fraction: float = Field(default=0.5, gt=0, le=1.0)
     max_runs: int | None = Field(default=None, gt=0)
 
