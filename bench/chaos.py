@@ -77,13 +77,17 @@ class Cluster:
             self.env["FOODVOL_DATABASE_URL"] = database_url
         self.server: subprocess.Popen | None = None
         self.workers: list[subprocess.Popen | None] = [None, None] if mode == "workers" else []
+        self.started_at: dict[int, float] = {}
+        self.start_s = 0.0  # how long a process takes to start here (measured on the first start)
         self.kills = {"server": 0, "worker": 0}
         self.log = open(data_dir / "processes.log", "ab")  # noqa: SIM115  (open for the run)
 
     def _spawn(self, *args: str) -> subprocess.Popen:
-        return subprocess.Popen(
+        p = subprocess.Popen(
             [sys.executable, "-m", "server.cli", *args], env=self.env, cwd=ROOT, stdout=self.log, stderr=self.log
         )
+        self.started_at[p.pid] = time.monotonic()
+        return p
 
     def start_server(self) -> None:
         self.server = self._spawn("serve", "--port", str(self.port), "--log-level", "warning")
@@ -92,10 +96,12 @@ class Cluster:
         self.workers[k] = self._spawn("worker", "--poll-s", "0.2")
 
     def start(self) -> None:
+        t0 = time.monotonic()
         self.start_server()
         for k in range(len(self.workers)):
             self.start_worker(k)
         self.wait_ready()
+        self.start_s = time.monotonic() - t0
 
     def wait_ready(self, timeout_s: float = 120.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -109,9 +115,11 @@ class Cluster:
         raise RuntimeError(f"the server did not come up; see {self.log.name}")
 
     def kill_one(self, rng: random.Random) -> None:
-        """SIGKILL the server or a worker, and start it again."""
-        if self.workers and rng.random() < 0.5:
-            k = rng.randrange(len(self.workers))
+        """SIGKILL the server or a worker that has had time to start (else it would never
+        work at all), and start it again."""
+        ready = [k for k, w in enumerate(self.workers) if time.monotonic() - self.started_at[w.pid] > self.start_s]
+        if ready and rng.random() < 0.7:
+            k = rng.choice(ready)
             self.workers[k].send_signal(signal.SIGKILL)
             self.workers[k].wait()
             self.kills["worker"] += 1
@@ -177,24 +185,26 @@ def run(mode: str, n: int, clients: int, kill_every: tuple[float, float], databa
     ]
     for t in threads:
         t.start()
-    while any(t.is_alive() for t in threads):
+
+    def unsettled() -> int:
+        with session_factory() as s:
+            return s.scalar(
+                select(func.count()).select_from(Capture).where(Capture.status.in_(("queued", "processing")))
+            )
+
+    # Workers measure after the answers: their kills go on until the queue is empty too.
+    while any(t.is_alive() for t in threads) or (mode == "workers" and unsettled()):
         # A process takes seconds to start: kill it at a random moment after it serves again,
         # so that kills land mid-request and mid-run, not only on a process still starting.
         cluster.wait_ready()
         time.sleep(rng.uniform(*kill_every))
-        if any(t.is_alive() for t in threads):
+        if any(t.is_alive() for t in threads) or (mode == "workers" and unsettled()):
             cluster.kill_one(rng)
     stream_s = time.monotonic() - t0
     # No more kills: let reclaim, workers and the orphan sweep finish what the kills left.
     cluster.wait_ready()
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        with session_factory() as s:
-            unsettled = s.scalar(
-                select(func.count()).select_from(Capture).where(Capture.status.in_(("queued", "processing")))
-            )
-        if not unsettled:
-            break
+    while time.monotonic() < deadline and unsettled():
         time.sleep(0.5)
     time.sleep(8)  # past the orphan grace: the maintenance loop sweeps once more
     cluster.stop()
@@ -202,7 +212,7 @@ def run(mode: str, n: int, clients: int, kill_every: tuple[float, float], databa
     blobs = BlobStore(data_dir / "blobs")
     with session_factory() as s:
         rows = {c.capture_id: c for c in s.scalars(select(Capture).where(Capture.study_id == STUDY))}
-        versions = dict(s.execute(select(Result.capture_pk, func.count()).group_by(Result.capture_pk)).tuples().all())
+        versions = dict(s.execute(select(Result.capture_pk, func.count()).group_by(Result.capture_pk)).all())
         names = referenced(s)
     files = {p.name for p in stored(blobs)}
     statuses = [c.status for c in rows.values()]
