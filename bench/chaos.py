@@ -41,13 +41,13 @@ from sqlalchemy import func, select
 from bench.machine import describe
 from server.auth import create_token
 from server.blobs import BlobStore
-from server.db.models import Capture, Result
+from server.db.models import Capture, CaptureBlob, Result, ResultArtefact
 from server.db.session import make_engine, make_session_factory, migrate
-from server.orphans import orphans, referenced, stored
+from server.orphans import orphans, stored
 from tests.server.synthetic import make_box_capture
 
 ROOT = Path(__file__).resolve().parents[1]
-STUDY, DEVICE = "chaos-study", "chaos-phone"
+DEVICE = "chaos-phone"
 
 
 def _free_port() -> int:
@@ -169,9 +169,11 @@ def run(mode: str, n: int, clients: int, kill_every: tuple[float, float], databa
     engine = make_engine(url)
     migrate(engine)
     session_factory = make_session_factory(engine)
+    study = f"chaos-{mode}-{seed}"  # each run its own study: a shared database holds both
     with session_factory() as s:
-        token = create_token(s, "device", study_id=STUDY, device_id=DEVICE)
-    captures = [make_box_capture(seed * 10_000 + k, device_id=DEVICE, study_id=STUDY) for k in range(n)]
+        token = create_token(s, "device", study_id=study, device_id=DEVICE)
+    offset = {"inline": 0, "workers": 5_000}[mode]
+    captures = [make_box_capture(seed * 10_000 + offset + k, device_id=DEVICE, study_id=study) for k in range(n)]
     cluster = Cluster(data_dir, database_url, mode)
     cluster.start()
     rng = random.Random(seed)
@@ -211,9 +213,16 @@ def run(mode: str, n: int, clients: int, kill_every: tuple[float, float], databa
 
     blobs = BlobStore(data_dir / "blobs")
     with session_factory() as s:
-        rows = {c.capture_id: c for c in s.scalars(select(Capture).where(Capture.study_id == STUDY))}
+        rows = {c.capture_id: c for c in s.scalars(select(Capture).where(Capture.study_id == study))}
         versions = dict(s.execute(select(Result.capture_pk, func.count()).group_by(Result.capture_pk)).all())
-        names = referenced(s)
+        names = set(s.scalars(select(CaptureBlob.sha256).join(Capture).where(Capture.study_id == study))) | set(
+            s.scalars(
+                select(ResultArtefact.sha256)
+                .join(Result, Result.id == ResultArtefact.result_id)
+                .join(Capture, Capture.id == Result.capture_pk)
+                .where(Capture.study_id == study)
+            )
+        )
     files = {p.name for p in stored(blobs)}
     statuses = [c.status for c in rows.values()]
     counts = {

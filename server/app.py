@@ -295,7 +295,8 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
 
 def _document_body_errors(app: FastAPI) -> None:
     """An operation with a request body can answer 400 (a body that cannot be parsed at all, e.g.
-    not UTF-8) and 422; say so in the OpenAPI of every such operation."""
+    not UTF-8) and 422, an authenticated one 429 (server.throttle); say so in the OpenAPI of
+    every such operation."""
     generate = app.openapi
 
     def openapi() -> dict:
@@ -309,6 +310,12 @@ def _document_body_errors(app: FastAPI) -> None:
                     responses = operation.setdefault("responses", {})
                     responses.setdefault("400", {"description": "malformed request", **error})
                     responses.setdefault("422", {"description": "invalid or inconsistent input", **error})
+                if isinstance(operation, dict) and "401" in operation.get("responses", {}):
+                    # Every authenticated route: a client that keeps failing to authenticate.
+                    operation["responses"].setdefault(
+                        "429",
+                        {"description": "too many failed authentications from this client (see Retry-After)", **error},
+                    )
         schema.setdefault("components", {}).setdefault("schemas", {}).setdefault(
             "ErrorBody", ErrorBody.model_json_schema(ref_template="#/components/schemas/{model}")
         )

@@ -21,7 +21,11 @@ from server.db.session import make_engine, make_session_factory, migrate
 from server.settings import Settings
 
 _DATA = Path(tempfile.mkdtemp(prefix="foodvol-schemathesis-"))
-_SETTINGS = Settings(data_dir=_DATA, model_path=_DATA / "no-model.onnx", max_body_bytes=2 * 1024 * 1024)
+# Its negative cases send wrong tokens on purpose: the failed-authentication throttle (tested in
+# test_hardening.py) would soon answer every request 429 and hide the routes from the run.
+_SETTINGS = Settings(
+    data_dir=_DATA, model_path=_DATA / "no-model.onnx", max_body_bytes=2 * 1024 * 1024, auth_max_failures=1_000_000
+)
 
 
 def _admin_token() -> str:
