@@ -432,3 +432,25 @@ def test_csv_export_keeps_numeric_ids(api, ids):
     text = api.client.get("/v1/results.csv", headers=api.token("researcher", study=ids["study"])).text
     row = next(csv.DictReader(io.StringIO(text)))
     assert row["participant_id"] == "-17" and row["label"] == "' =cmd"
+
+
+def test_a_run_longer_than_its_lease_keeps_it_by_renewing(api, ids):
+    import time
+
+    pk = _store_queued(api, ids, seed=331)
+    state = api.app.state
+    real = state.processor.pipeline
+
+    def slow(inputs):
+        time.sleep(2.0)  # more than three leases
+        return real(inputs)
+
+    holder = Processor(state.session_factory, state.blobs, slow, state.settings.limits, lease_s=0.6)
+    run = threading.Thread(target=holder.process, args=(pk,))
+    run.start()
+    taken = []
+    while run.is_alive():  # another worker tries to claim it all along
+        taken.append(_worker(api)._claim(pk, strict=False))
+        time.sleep(0.1)
+    run.join()
+    assert len(taken) > 5 and not any(taken) and _results(api, pk) == 1
