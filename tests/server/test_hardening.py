@@ -35,6 +35,11 @@ def _results(api, capture_pk: str) -> int:
         return s.scalar(select(func.count()).select_from(Result).where(Result.capture_pk == capture_pk))
 
 
+def _status(api, capture_pk: str) -> str:
+    with api.app.state.session_factory() as s:
+        return s.scalar(select(Capture.status).where(Capture.id == capture_pk))
+
+
 def _store_queued(api, ids, seed: int) -> str:
     """A capture stored and left queued, as a server killed between its commit and its run
     leaves it."""
@@ -448,6 +453,8 @@ def test_a_run_longer_than_its_lease_keeps_it_by_renewing(api, ids):
     holder = Processor(state.session_factory, state.blobs, slow, state.settings.limits, lease_s=0.6)
     run = threading.Thread(target=holder.process, args=(pk,))
     run.start()
+    while _status(api, pk) != "processing":  # the holder has claimed it
+        time.sleep(0.01)
     taken = []
     while run.is_alive():  # another worker tries to claim it all along
         taken.append(_worker(api)._claim(pk, strict=False))

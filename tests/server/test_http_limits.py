@@ -6,6 +6,8 @@ from __future__ import annotations
 import socket
 import time
 
+import httpx
+
 from server.app import create_app
 from server.cli import _ServerThread
 from server.settings import Settings
@@ -71,9 +73,11 @@ def test_slow_clients_hold_no_connection(tmp_path):
                 except OSError:
                     break
             assert data.startswith(b"HTTP/1.1 408") and time.monotonic() - t0 < 5, data[:200]
-        # A prompt client is served as before, also on a kept-alive connection.
-        with socket.create_connection(addr) as s:
-            for _ in range(2):
-                s.sendall(b"GET /v1/health HTTP/1.1\r\nHost: x\r\n\r\n")
-                s.settimeout(5)
-                assert s.recv(4096).startswith(b"HTTP/1.1 200")
+        # A prompt client is served as before, also on a kept-alive connection, and past the
+        # header deadline of its first request.
+        with httpx.Client(base_url=server.url, timeout=10) as http:
+            assert http.get("/v1/health").status_code == 200
+            time.sleep(0.5)
+            assert http.get("/v1/health").status_code == 200
+            time.sleep(0.7)
+            assert http.get("/v1/health").status_code == 200
