@@ -461,3 +461,40 @@ def test_a_run_longer_than_its_lease_keeps_it_by_renewing(api, ids):
         time.sleep(0.1)
     run.join()
     assert len(taken) > 5 and not any(taken) and _results(api, pk) == 1
+
+
+# --------------------------------------------------------------------- 1. bounded concurrency
+
+
+def test_runs_at_once_are_bounded_by_memory_and_the_semaphore(api, ids):
+    import os
+    import time
+
+    from server.capacity import memory_limit_bytes, runs_that_fit
+
+    assert runs_that_fit(memory_limit_bytes() * 10) == 1  # a run bigger than the machine: one at a time
+    assert runs_that_fit(1) == (os.cpu_count() or 1)  # never more runs than cores
+    assert Settings(max_runs=3).pipeline_runs() == 3
+    pks = [_store_queued(api, ids, seed=395 + k) for k in range(4)]
+    state = api.app.state
+    real, running, most = state.processor.pipeline, [0], [0]
+    lock = threading.Lock()
+
+    def counting(inputs):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        try:
+            time.sleep(1.0)  # long enough that every waiting run would overlap without the bound
+            return real(inputs)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    processor = Processor(state.session_factory, state.blobs, counting, state.settings.limits, max_runs=2)
+    threads = [threading.Thread(target=processor.process, args=(pk,)) for pk in pks]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert most[0] == 2 and [_status(api, pk) for pk in pks] == ["done"] * 4
