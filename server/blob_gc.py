@@ -17,7 +17,7 @@ from sqlalchemy import select, union
 from sqlalchemy.orm import Session, sessionmaker
 
 from server.blobs import BlobStore
-from server.db.models import CaptureBlob, ResultArtefact
+from server.db.models import Bowl, CaptureBlob, ResultArtefact
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,11 @@ def _referenced(session: Session, shas: list[str] | None = None) -> set[str]:
     parts, artefacts = select(CaptureBlob.sha256), select(ResultArtefact.sha256)
     if shas is not None:
         parts, artefacts = parts.where(CaptureBlob.sha256.in_(shas)), artefacts.where(ResultArtefact.sha256.in_(shas))
-    return set(session.scalars(union(parts, artefacts)))
+    found = set(session.scalars(union(parts, artefacts)))
+    # a bowl registration keeps its uploaded parts (photo, depth) in its request
+    for request in session.scalars(select(Bowl.request)):
+        found |= {p["sha256"] for p in (request or {}).get("parts", {}).values() if "sha256" in p}
+    return found if shas is None else found & set(shas)
 
 
 def sweep_orphans(

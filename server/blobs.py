@@ -91,7 +91,7 @@ class LocalBlobStore(BlobStore):
         digest = sha256_hex(data)
         target = self.path(digest)
         if target.exists() and target.stat().st_size == len(data):
-            os.utime(target)  # a fresh time: the orphan sweep's grace covers this upload too
+            os.utime(target)  # in use again: not an orphan for the sweep (server/blob_gc.py)
             return digest
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-")

@@ -111,7 +111,7 @@ def reprocess_capture(id: str, session: SessionDep, principal: ResearcherDep, pr
         queue.reprocess(session, capture)
         body = CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json")
         return JSONResponse(body, status_code=202)
-    processor.process(capture.id)
+    processor.process(capture.id, again=True)
     session.expire_all()
     return capture_out(session.get(Capture, capture.id))
 
@@ -194,8 +194,9 @@ def get_masks_png(
     ] = "items",
     result_version: VersionQ = None,
 ):
-    """16-bit PNG at rgb resolution: pixel = the item's mask_index (0 = none), or with
-    layer=references the k-th plate or bowl found."""
+    """16-bit PNG at the working resolution (the rgb's, downscaled to FOODVOL_WORKING_PIXELS if
+    larger): pixel = the item's mask_index (0 = none), or with layer=references the k-th plate
+    or bowl found."""
     capture = _readable_capture(session, principal, id)
     result = _result(session, capture, result_version)
     data = processor.artefact(result, "item_labels" if layer == "items" else "reference_labels")
