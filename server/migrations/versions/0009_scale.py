@@ -12,7 +12,7 @@ procrastinate upgrade that changes the schema ships SQL migrations of its own: a
 a new revision (procrastinate.schema.SchemaManager.get_migrations_path()).
 
 Revision ID: 0009
-Revises: 0007 (while issue 14 is developed; re-pointed at the newest revision when merged)
+Revises: 0008
 """
 
 from __future__ import annotations
