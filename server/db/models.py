@@ -67,7 +67,6 @@ class Capture(Base):
         Index("ix_captures_status_received", "status", "received_at"),
         Index("ix_captures_meal", "meal_id"),
         Index("ix_captures_participant_sort", "participant_id", "sort_at"),
-        Index("ix_captures_status_received", "status", "received_at"),
         Index("ix_captures_current_result", "current_result_id"),
     )
 

@@ -24,11 +24,11 @@ down_revision = "0008"
 branch_labels = None
 depends_on = None
 
+# (captures (status, received_at), the worker poll's, comes with 0008)
 INDEXES = {
     "ix_result_items_study_sort": ("result_items", ["study_id", "sort_at", "id"]),
     "ix_result_items_participant_sort": ("result_items", ["participant_id", "sort_at", "id"]),
     "ix_result_items_device_sort": ("result_items", ["device_id", "sort_at", "id"]),
-    "ix_captures_status_received": ("captures", ["status", "received_at"]),
     # /v1/results joins an item to its capture by the capture's current result
     "ix_captures_current_result": ("captures", ["current_result_id"]),
 }
