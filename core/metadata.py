@@ -65,10 +65,24 @@ class ConfidenceMeta(_Strict):
 
 
 class StereoMeta(_Strict):
-    baseline_mm: float = Field(gt=0, le=10000)
-    intrinsics: IntrinsicsIn
+    """A rectified pair (baseline_mm and the rectified intrinsics), or a raw pair naming its
+    rig's registered calibration (calibration_id: the server rectifies it; baseline and
+    intrinsics then come from the calibration). width, height: the images sent."""
+
+    baseline_mm: float | None = Field(default=None, gt=0, le=10000)
+    intrinsics: IntrinsicsIn | None = None
     width: int = Field(gt=0, le=8192)
     height: int = Field(gt=0, le=8192)
+    calibration_id: str | None = Field(default=None, min_length=1, max_length=128)
+
+    @model_validator(mode="after")
+    def _rectified_or_calibrated(self) -> StereoMeta:
+        if self.calibration_id is None and (self.baseline_mm is None or self.intrinsics is None):
+            raise ValueError(
+                'a rectified stereo pair needs "baseline_mm" and "intrinsics"; a raw pair names its rig with '
+                '"calibration_id" (POST /v1/stereo/calibrations)'
+            )
+        return self
 
 
 class ReferenceMeta(_Strict):

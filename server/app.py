@@ -25,7 +25,7 @@ from core.errors import FoodvolError
 from core.threads import limit_numeric_threads
 from nutrient_db.bundle import ensure_loaded
 from nutrient_db.repository import FoodRepository
-from server.api import bowls, captures, corrections, exports, foods, health, meals, results
+from server.api import bowls, captures, corrections, exports, foods, health, meals, results, stereo_calibrations
 from server.blobs import BlobStore
 from server.db.session import make_engine, make_session_factory, migrate
 from server.pipeline.run import run_pipeline
@@ -248,6 +248,7 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
     app.include_router(corrections.router)
     app.include_router(meals.router)
     app.include_router(exports.router)
+    app.include_router(stereo_calibrations.router)
     _document_body_errors(app)
     return app
 

@@ -33,6 +33,7 @@ from server.pipeline.decode import PARTS, Limits, content_type_of, decode_captur
 from server.pipeline.inputs import CaptureInputs
 from server.processing import Processor, resolve_reference
 from server.schemas import CaptureOut
+from server.stereo_calibrations import resolve_calibration
 from server.views import capture_out
 
 
@@ -126,8 +127,9 @@ def ingest_capture(
         return IngestOutcome(existing, replayed=True)
 
     reference = resolve_reference(session, meta, study_id)
+    calibration = resolve_calibration(session, meta, study_id)
     t0 = time.perf_counter()
-    inputs = decode_capture(meta, parts, limits=limits, reference=reference)
+    inputs = decode_capture(meta, parts, limits=limits, reference=reference, stereo_calibration=calibration)
     decode_ms = (time.perf_counter() - t0) * 1000.0
 
     now = datetime.now(UTC)

@@ -31,6 +31,7 @@ from server.pipeline.bowl_template import BowlTemplate
 from server.pipeline.decode import Limits, decode_capture, encode_depth_png16_mm
 from server.pipeline.inputs import CaptureInputs, Reference
 from server.pipeline.result import PIPELINE_VERSION, PipelineOutput
+from server.stereo_calibrations import resolve_calibration
 
 log = logging.getLogger(__name__)
 
@@ -119,7 +120,8 @@ class Processor:
         meta = CaptureMetadata.model_validate(capture.metadata_json)
         parts = {b.kind: self.blobs.get(b.sha256) for b in capture.blobs}
         reference = resolve_reference(session, meta, capture.study_id)
-        return decode_capture(meta, parts, limits=self.limits, reference=reference)
+        calibration = resolve_calibration(session, meta, capture.study_id)
+        return decode_capture(meta, parts, limits=self.limits, reference=reference, stereo_calibration=calibration)
 
     def process(self, capture_pk: str, inputs: CaptureInputs | None = None, decode_ms: float | None = None) -> str:
         """queued/done/failed -> processing -> done | failed. Returns the final status.

@@ -293,6 +293,26 @@ class BowlLevelOut(BaseModel):
     volume_ml: float
 
 
+class StereoIntrinsicsOut(BaseModel):
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+class StereoCalibrationOut(BaseModel):
+    id: str
+    name: str | None = None
+    study_id: str | None = None
+    created_at: datetime
+    image_size: list[int] = Field(description="[width, height] of the raw images the calibration is for [px]")
+    baseline_mm: float = Field(description="baseline of the rectified pair [mm]")
+    rectified_intrinsics: StereoIntrinsicsOut = Field(description="the left rectified camera's [px]")
+    rms_reprojection_px: float | None = Field(default=None, description="the stereo calibration's RMS error [px]")
+    pairs_used: int | None = None
+    calibration: dict = Field(description="the calibration file as stored (format foodvol-stereo-calibration)")
+
+
 class BowlOut(BaseModel):
     id: str
     name: str

@@ -184,6 +184,19 @@ class Bowl(Base):
     body: Mapped[dict] = mapped_column(JSON)
 
 
+class StereoCalibrationRow(Base):
+    """A registered stereo calibration (POST /v1/stereo/calibrations): the file `foodvol stereo
+    calibrate` writes, as uploaded and validated (server/stereo_calibrations.py)."""
+
+    __tablename__ = "stereo_calibrations"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    name: Mapped[str | None] = mapped_column(String(256))
+    study_id: Mapped[str | None] = mapped_column(String(128))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    calibration: Mapped[dict] = mapped_column(JSON)
+
+
 class CorrectionEvent(Base):
     """One correction of a capture's result (server/corrections.py), append-only: no route or
     command updates or deletes a row, and the database refuses both (triggers of migration 0007).

@@ -24,6 +24,7 @@ from core.camera import Intrinsics
 from core.errors import DecodeError, InvalidInput, PayloadTooLarge, UnsupportedMediaType
 from core.metadata import CaptureMetadata, IntrinsicsIn
 from server.pipeline.inputs import CaptureInputs, ItemHint, Reference, StereoPair
+from server.pipeline.stereo_calibration import StereoCalibration, rectify_pair
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
@@ -35,8 +36,8 @@ PARTS: dict[str, str] = {
     "rgb": "PNG or JPEG colour image",
     "depth": "depth map in metadata.depth.encoding",
     "confidence": "per-depth-pixel confidence, PNG or raw bytes",
-    "stereo_left": "rectified left image",
-    "stereo_right": "rectified right image",
+    "stereo_left": "left image (rectified, or raw when metadata.stereo names a calibration)",
+    "stereo_right": "right image (rectified, or raw when metadata.stereo names a calibration)",
     "masks": "8/16-bit grey PNG, k = metadata.items[k-1]",
 }
 
@@ -346,11 +347,14 @@ def decode_capture(
     *,
     limits: Limits = Limits(),
     reference: Reference | None = None,
+    stereo_calibration: StereoCalibration | None = None,
 ) -> CaptureInputs:
     """Validate and decode one capture: the decode stage.
 
     parts : multipart part name -> bytes (the names of PARTS); unknown names are rejected.
     reference : the resolved reference (e.g. with a bowl profile); default from metadata.
+    stereo_calibration : the calibration metadata.stereo.calibration_id names (the server's
+        registry resolves it); the raw pair is rectified with it.
     """
     unknown = set(parts) - set(PARTS)
     if unknown:
@@ -393,9 +397,18 @@ def decode_capture(
         size = (s.width, s.height)
         left = decode_grey(parts["stereo_left"], expect=size, max_pixels=max_image_pixels, part="stereo_left")
         right = decode_grey(parts["stereo_right"], expect=size, max_pixels=max_image_pixels, part="stereo_right")
-        stereo = StereoPair(
-            left=left, right=right, intrinsics=_intrinsics(s.intrinsics, *size), baseline_m=s.baseline_mm / 1000.0
-        )
+        if s.calibration_id is None:
+            stereo = StereoPair(
+                left=left, right=right, intrinsics=_intrinsics(s.intrinsics, *size), baseline_m=s.baseline_mm / 1000.0
+            )
+        elif stereo_calibration is None:
+            raise InvalidInput(
+                f"stereo.calibration_id {s.calibration_id!r} names no calibration known here: register it with "
+                "POST /v1/stereo/calibrations",
+                code="unknown_stereo_calibration",
+            )
+        else:
+            stereo = rectify_pair(left, right, stereo_calibration)
 
     masks = None
     if "masks" in parts:

@@ -257,7 +257,8 @@ def rectify_images(left: np.ndarray, right: np.ndarray, cal: StereoCalibration) 
         if (w, h) != cal.image_size:
             raise InvalidInput(
                 f"the {name} image is {w}x{h} but the stereo calibration is for {cal.image_size[0]}x{cal.image_size[1]} "
-                "images: use this rig's calibration, at the resolution it was made at"
+                "images: use this rig's calibration, at the resolution it was made at",
+                code="stereo_calibration_mismatch",
             )
     out = []
     for img, K, D, Rr, P in ((left, cal.K1, cal.D1, cal.R1, cal.P1), (right, cal.K2, cal.D2, cal.R2, cal.P2)):
@@ -267,22 +268,24 @@ def rectify_images(left: np.ndarray, right: np.ndarray, cal: StereoCalibration) 
 
 
 def row_misalignment_px(left: np.ndarray, right: np.ndarray, max_features: int = 2000) -> tuple[float, int]:
-    """The rows' offset (px) between two images, from ORB feature matches, and the matches' count.
+    """The rows' offset (px) between two images, from SIFT feature matches, and the matches' count.
 
     A rectified pair has dy = 0 for every true match. Repetitive texture (a chessboard, a dot
-    pattern) makes many false matches, spread over many offsets, so the offset is the mode of
+    pattern) makes false matches; SIFT's descriptors (with Lowe's ratio test at 0.75) keep far
+    fewer of them than binary ORB ones, which on a chessboard pair matched one square up or
+    down more often than the true corner. They spread over many offsets, so the offset is the mode of
     the matches' signed dy (0.5 px bins over +-64 px, then the mean of the matches within
     1 px of it) and its absolute value is returned; NaN with fewer than 8 matches."""
-    orb = cv2.ORB_create(max_features)
+    sift = cv2.SIFT_create(max_features)
     g = [a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY) for a in (np.asarray(left), np.asarray(right))]
-    ka, da = orb.detectAndCompute(g[0], None)
-    kb, db = orb.detectAndCompute(g[1], None)
+    ka, da = sift.detectAndCompute(g[0], None)
+    kb, db = sift.detectAndCompute(g[1], None)
     if da is None or db is None or len(ka) < 8 or len(kb) < 8:
         return float("nan"), 0
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    bf = cv2.BFMatcher(cv2.NORM_L2)
     dys = []
     for pair in bf.knnMatch(da, db, k=2):
-        if len(pair) == 2 and pair[0].distance < 0.8 * pair[1].distance:
+        if len(pair) == 2 and pair[0].distance < 0.75 * pair[1].distance:
             pa, pb = ka[pair[0].queryIdx].pt, kb[pair[0].trainIdx].pt
             if pa[0] - pb[0] > -2.0:  # the right image's match lies left of (or at) the left one's
                 dys.append(pa[1] - pb[1])
@@ -309,7 +312,8 @@ def rectify_pair(left: np.ndarray, right: np.ndarray, calibration: StereoCalibra
     if n >= 8 and dy > MAX_ROW_ERROR_PX:
         raise InvalidInput(
             f"after rectification with this calibration the pair's rows still differ by {dy:.1f} px (median of {n} "
-            "matched features): the calibration does not match these images; recalibrate the rig"
+            "matched features): the calibration does not match these images; recalibrate the rig",
+            code="stereo_calibration_mismatch",
         )
     grey = [a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY) for a in (L, R)]
     return StereoPair(
