@@ -104,7 +104,7 @@ def report(rig: StereoRig, fill: str, rows: list[dict], failed: list[dict]) -> N
     print(f"\n{rig.name} rig, fill={fill}: {len(rows)} captures measured, {len(failed)} failed")
     print(
         f"{'food':<13} {'n':>3} {'truth':>6} {'env':>6} {'bias%':>6} {'MAPE%':>6} {'sdTrial%':>8} {'sdPos%':>7} "
-        f"{'in1sd':>6} {'covF':>5} {'covT':>5} {'matchF':>6}"
+        f"{'in1sd':>6} {'in2sd':>6} {'covF':>5} {'covT':>5} {'matchF':>6}"
     )
     by = defaultdict(list)
     for r in rows:
@@ -122,18 +122,20 @@ def report(rig: StereoRig, fill: str, rows: list[dict], failed: list[dict]) -> N
         sd_trial = np.mean([np.std(v, ddof=1) for v in pos.values() if len(v) > 1]) if len(rs) > 1 else np.nan
         sd_pos = np.std([np.mean(v) for v in pos.values()], ddof=1) if len(pos) > 1 else np.nan
         in1 = np.mean([abs(r["est"] - r["truth"]) <= r["sd"] for r in rs]) * 100
+        in2 = np.mean([abs(r["est"] - r["truth"]) <= 2 * r["sd"] for r in rs]) * 100
         print(
             f"{label:<13} {len(rs):>3} {rs[0]['truth']:>6.1f} {np.mean([r['envelope'] for r in rs]):>6.1f} "
-            f"{e.mean():>+6.2f} {np.abs(e).mean():>6.2f} {sd_trial:>8.2f} {sd_pos:>7.2f} {in1:>6.0f} "
+            f"{e.mean():>+6.2f} {np.abs(e).mean():>6.2f} {sd_trial:>8.2f} {sd_pos:>7.2f} {in1:>6.0f} {in2:>6.0f} "
             f"{np.mean([r['cov_food'] for r in rs]):>5.3f} {np.mean([r['cov_tray'] for r in rs]):>5.3f} "
             f"{np.mean([r['matched_food'] for r in rs]):>6.3f}"
         )
     if all_e:
         a = np.abs(all_e)
         in1 = np.mean([abs(r["est"] - r["truth"]) <= r["sd"] for r in rows]) * 100
+        in2 = np.mean([abs(r["est"] - r["truth"]) <= 2 * r["sd"] for r in rows]) * 100
         print(
             f"{'ALL':<13} {len(rows):>3} {'':>6} {'':>6} {np.mean(all_e):>+6.2f} {a.mean():>6.2f} {'':>8} {'':>7} "
-            f"{in1:>6.0f} {np.mean([r['cov_food'] for r in rows]):>5.3f} "
+            f"{in1:>6.0f} {in2:>6.0f} {np.mean([r['cov_food'] for r in rows]):>5.3f} "
             f"{np.mean([r['cov_tray'] for r in rows]):>5.3f} {np.mean([r['matched_food'] for r in rows]):>6.3f}"
         )
     d = np.array([r["disp_sd"] for r in rows])
@@ -168,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         "per model, models "
         f"{args.foods or ','.join(F.FOODCAM_VOLUMES_ML)}, rigs {args.rigs}, fills {args.fills}, masks supplied; "
         "columns: sdTrial = mean sd of the error over trials at one position, sdPos = sd over positions of their "
-        "mean; in1sd = share within the reported volume_ml_sd; covF/covT = share of food / tray pixels with depth; matchF = share of "
+        "mean; in1sd / in2sd = share of truths within 1 / 2 reported volume_ml_sd (a calibrated sd covers 68 / 95 %); covF/covT = share of food / tray pixels with depth; matchF = share of "
         "food pixels matched (not filled)"
     )
     labels = tuple(x for x in args.foods.split(",") if x)

@@ -475,3 +475,20 @@ def plate_scale(
         "plate_outline": check.source,
     }
     return DepthScale(factor=check.scale, relative_sd=relative_sd, reference=reference)
+
+
+def with_known_scale(check: DepthScale, prior_relative_sd: float) -> DepthScale:
+    """A depth whose scale is known independently (a calibrated stereo pair: Z = f B / d, with f
+    and B from the rig's calibration) combined with the plate check by inverse variance: the
+    check moves the scale only as far as its own sd allows against the prior's. Without a check
+    (no plate, or its rim not found) the scale is the prior's, with the prior's sd."""
+    p2 = float(prior_relative_sd) ** 2
+    if check.reference is None or "scale_correction" not in check.reference:
+        return DepthScale(relative_sd=float(prior_relative_sd), reference=check.reference, warnings=check.warnings)
+    c2 = float(check.relative_sd) ** 2
+    w = p2 / (p2 + c2)
+    factor = 1.0 + w * (check.factor - 1.0)
+    reference = dict(check.reference, scale_correction=round(factor, 4), plate_scale_weight=round(w, 3))
+    return DepthScale(
+        factor=factor, relative_sd=float(np.sqrt(p2 * c2 / (p2 + c2))), reference=reference, warnings=check.warnings
+    )

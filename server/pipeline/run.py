@@ -53,7 +53,7 @@ from server.pipeline.items import FoundItems, Item, Segmenter, find_items
 from server.pipeline.layout import at_position, item_positions_mm
 from server.pipeline.nutrition import FoodResolver, item_result
 from server.pipeline.overlay import draw_overlay
-from server.pipeline.plate_rim import DepthScale, ScaleParams, plate_scale
+from server.pipeline.plate_rim import DepthScale, ScaleParams, plate_scale, with_known_scale
 from server.pipeline.result import Artefacts, PipelineOutput, Quality
 from server.pipeline.shapes import shape_prior
 from server.pipeline.stereo import StereoParams
@@ -176,6 +176,8 @@ def run_pipeline(
                     plate_mask,
                     params.scale,
                 )
+            if depth.stereo is not None:
+                scale = with_known_scale(scale, params.stereo.scale_relative_sd)
         volumes = []
         for k, item in enumerate(found.items):
             with timer("items"):

@@ -68,6 +68,9 @@ class StereoParams:
     fill_occlusions : with fill="ours", give occluded pixels the background's depth.
     max_fill_spread_px : with fill="ours", fill a mismatch hole only when its rim's disparities
         spread (5-95 %) less than this.
+    scale_relative_sd : relative sd of the depth scale f B of a calibrated pair (a chessboard
+        calibration fixes f and B to a few tenths of a percent: the printed square's size and
+        the fit's own error); the plate check is weighed against it (plate_rim.with_known_scale).
     """
 
     min_depth_m: float | None = None
@@ -79,6 +82,7 @@ class StereoParams:
     fill: Literal["ours", "foodcam", "none"] = "ours"
     fill_occlusions: bool = True
     max_fill_spread_px: float = 2.0
+    scale_relative_sd: float = 0.003
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ import pytest
 from core.camera import Intrinsics
 from core.errors import InvalidInput
 from server.pipeline.inputs import CaptureInputs, StereoPair
+from server.pipeline.plate_rim import DepthScale, with_known_scale
 from server.pipeline.run import measure_scene
 from server.pipeline.stereo import (
     MATCHED,
@@ -171,7 +172,10 @@ def test_stereo_capture_goes_through_measure_scene():
         gravity=pose.gravity_camera(),
         stereo=StereoPair(left=left, right=right, intrinsics=K, baseline_m=BASELINE),
     )
-    item = measure_scene(inputs, [idx == 0], ["brownie"]).items[0]
+    out = measure_scene(inputs, [idx == 0], ["brownie"])
+    item = out.items[0]
+    # a calibrated pair's depth is metric: its scale sd is the calibration's, not depth from motion's
+    assert out.scale_relative_sd == pytest.approx(StereoParams().scale_relative_sd)
     # Block matching smooths the box's edges over its window (1.5 mm at this distance) and
     # the texture is blocky; 6 % bounds the result for this 90 mL box.
     assert item.volume_ml == pytest.approx(90.0, rel=0.06)
@@ -203,3 +207,15 @@ def test_bad_pairs_are_clear_errors():
             StereoPair(left=a, right=_shifted(a, 15.0), intrinsics=K, baseline_m=BASELINE),
             StereoParams(min_depth_m=2.0, max_depth_m=1.0),
         )
+
+
+def test_a_known_scale_weighs_the_plate_check_by_inverse_variance():
+    check = DepthScale(factor=1.012, relative_sd=0.006, reference={"scale_correction": 1.012, "plate_outline": "rgb"})
+    got = with_known_scale(check, 0.003)
+    # weight 0.003^2 / (0.003^2 + 0.006^2) = 0.2; combined sd 1 / sqrt(1/0.003^2 + 1/0.006^2)
+    assert got.factor == pytest.approx(1.0024)
+    assert got.relative_sd == pytest.approx(0.003 * 0.006 / np.hypot(0.003, 0.006))
+    assert got.reference["scale_correction"] == pytest.approx(1.0024) and got.reference["plate_scale_weight"] == 0.2
+    # no plate rim found: the prior alone, the check's warning kept
+    none = with_known_scale(DepthScale(relative_sd=0.01, warnings=("plate rim not found",)), 0.003)
+    assert none.factor == 1.0 and none.relative_sd == 0.003 and none.warnings == ("plate rim not found",)
