@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         "per model, models "
         f"{args.foods or ','.join(F.FOODCAM_VOLUMES_ML)}, rigs {args.rigs}, fills {args.fills}, masks supplied; "
         "columns: sdTrial = mean sd of the error over trials at one position, sdPos = sd over positions of their "
-        "mean; in1sd / in2sd = share of truths within 1 / 2 reported volume_ml_sd (a calibrated sd covers 68 / 95 %); covF/covT = share of food / tray pixels with depth; matchF = share of "
+        "mean; in1sd / in2sd = share of truths within 1 / 2 reported volume_ml_sd (a calibrated sd covers 68 / 95 %); "
+        "covF/covT = share of food / tray pixels with depth; matchF = share of "
         "food pixels matched (not filled)"
     )
     labels = tuple(x for x in args.foods.split(",") if x)
