@@ -67,11 +67,17 @@ def run(rig: StereoRig, layout: list[F.Trial], yaw: float, fills: tuple[str, ...
         item = cap.truth["items"][0]
         mask = inputs.masks == item["mask_index"]
         tray = (cap.reference_mask > 0) & ~mask
+        depths = {}  # one matching per hole filling: ours-platescale shares ours'
         for fill in fills:
-            params = StereoParams(fill=fill)
+            if fill == "ours-platescale":
+                params = StereoParams(fill="ours", scale_relative_sd=float("inf"))
+            else:
+                params = StereoParams(fill=fill)
             t0 = time.perf_counter()
             try:
-                depth = depth_from_stereo(inputs.stereo, params)  # for its coverage figures
+                if params.fill not in depths:  # for its coverage figures
+                    depths[params.fill] = depth_from_stereo(inputs.stereo, params)
+                depth = depths[params.fill]
                 sv = measure_scene(
                     inputs, [mask], [item["label"] if with_labels else None], params=PipelineParams(stereo=params)
                 )
@@ -153,8 +159,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=4, help="captures per position")
     ap.add_argument("--seed", type=int, default=2027)
     ap.add_argument("--rigs", default="foodcam,phone")
-    ap.add_argument("--fills", default="ours,foodcam")
+    ap.add_argument(
+        "--fills",
+        default="ours,foodcam",
+        help="ours, foodcam (FOODCAM's Gaussian interpolation + median), none, or ours-platescale (ours with the "
+        "plate check alone setting the depth scale, as before the stereo scale prior)",
+    )
     ap.add_argument("--foods", default="", help="comma-separated subset of the five models")
+    ap.add_argument(
+        "--first-trials",
+        type=int,
+        default=0,
+        help="measure only the first N trials at each position of the --trials layout (the same captures as "
+        "the full run's first N; 0 = all)",
+    )
     ap.add_argument(
         "--labels",
         choices=("none", "true"),
@@ -167,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {describe()}")
     print(
         f"settings: seed={args.seed}, labels={args.labels}, {args.positions} positions x {args.trials} trials "
-        "per model, models "
+        f"per model{f' (the first {args.first_trials} measured)' if args.first_trials else ''}, models "
         f"{args.foods or ','.join(F.FOODCAM_VOLUMES_ML)}, rigs {args.rigs}, fills {args.fills}, masks supplied; "
         "columns: sdTrial = mean sd of the error over trials at one position, sdPos = sd over positions of their "
         "mean; in1sd / in2sd = share of truths within 1 / 2 reported volume_ml_sd (a calibrated sd covers 68 / 95 %); "
@@ -176,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     labels = tuple(x for x in args.foods.split(",") if x)
     layout = F.table4_layout(args.seed, args.positions, args.trials, labels=labels)
+    if args.first_trials:
+        layout = [t for t in layout if t.trial < args.first_trials]
     yaw = float(np.random.default_rng(args.seed).uniform(0, 2 * np.pi))
     rigs = {"foodcam": FOODCAM, "phone": PHONE}
     fills = tuple(args.fills.split(","))

@@ -482,6 +482,8 @@ def with_known_scale(check: DepthScale, prior_relative_sd: float) -> DepthScale:
     and B from the rig's calibration) combined with the plate check by inverse variance: the
     check moves the scale only as far as its own sd allows against the prior's. Without a check
     (no plate, or its rim not found) the scale is the prior's, with the prior's sd."""
+    if not np.isfinite(prior_relative_sd):  # no prior: the check alone, as for depth from motion
+        return check
     p2 = float(prior_relative_sd) ** 2
     if check.reference is None or "scale_correction" not in check.reference:
         return DepthScale(relative_sd=float(prior_relative_sd), reference=check.reference, warnings=check.warnings)

@@ -70,7 +70,8 @@ class StereoParams:
         spread (5-95 %) less than this.
     scale_relative_sd : relative sd of the depth scale f B of a calibrated pair (a chessboard
         calibration fixes f and B to a few tenths of a percent: the printed square's size and
-        the fit's own error); the plate check is weighed against it (plate_rim.with_known_scale).
+        the fit's own error); the plate check is weighed against it (plate_rim.with_known_scale);
+        inf = no prior (the plate check alone decides, as for depth from motion).
     """
 
     min_depth_m: float | None = None

@@ -219,3 +219,4 @@ def test_a_known_scale_weighs_the_plate_check_by_inverse_variance():
     # no plate rim found: the prior alone, the check's warning kept
     none = with_known_scale(DepthScale(relative_sd=0.01, warnings=("plate rim not found",)), 0.003)
     assert none.factor == 1.0 and none.relative_sd == 0.003 and none.warnings == ("plate rim not found",)
+    assert with_known_scale(check, float("inf")) is check  # no prior: the check alone
