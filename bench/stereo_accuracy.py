@@ -67,11 +67,17 @@ def run(rig: StereoRig, layout: list[F.Trial], yaw: float, fills: tuple[str, ...
         item = cap.truth["items"][0]
         mask = inputs.masks == item["mask_index"]
         tray = (cap.reference_mask > 0) & ~mask
+        depths = {}  # one matching per hole filling: ours-platescale shares ours'
         for fill in fills:
-            params = StereoParams(fill=fill)
+            if fill == "ours-platescale":
+                params = StereoParams(fill="ours", scale_relative_sd=float("inf"))
+            else:
+                params = StereoParams(fill=fill)
             t0 = time.perf_counter()
             try:
-                depth = depth_from_stereo(inputs.stereo, params)  # for its coverage figures
+                if params.fill not in depths:  # for its coverage figures
+                    depths[params.fill] = depth_from_stereo(inputs.stereo, params)
+                depth = depths[params.fill]
                 sv = measure_scene(
                     inputs, [mask], [item["label"] if with_labels else None], params=PipelineParams(stereo=params)
                 )
@@ -104,7 +110,7 @@ def report(rig: StereoRig, fill: str, rows: list[dict], failed: list[dict]) -> N
     print(f"\n{rig.name} rig, fill={fill}: {len(rows)} captures measured, {len(failed)} failed")
     print(
         f"{'food':<13} {'n':>3} {'truth':>6} {'env':>6} {'bias%':>6} {'MAPE%':>6} {'sdTrial%':>8} {'sdPos%':>7} "
-        f"{'in1sd':>6} {'covF':>5} {'covT':>5} {'matchF':>6}"
+        f"{'in1sd':>6} {'in2sd':>6} {'covF':>5} {'covT':>5} {'matchF':>6}"
     )
     by = defaultdict(list)
     for r in rows:
@@ -122,18 +128,20 @@ def report(rig: StereoRig, fill: str, rows: list[dict], failed: list[dict]) -> N
         sd_trial = np.mean([np.std(v, ddof=1) for v in pos.values() if len(v) > 1]) if len(rs) > 1 else np.nan
         sd_pos = np.std([np.mean(v) for v in pos.values()], ddof=1) if len(pos) > 1 else np.nan
         in1 = np.mean([abs(r["est"] - r["truth"]) <= r["sd"] for r in rs]) * 100
+        in2 = np.mean([abs(r["est"] - r["truth"]) <= 2 * r["sd"] for r in rs]) * 100
         print(
             f"{label:<13} {len(rs):>3} {rs[0]['truth']:>6.1f} {np.mean([r['envelope'] for r in rs]):>6.1f} "
-            f"{e.mean():>+6.2f} {np.abs(e).mean():>6.2f} {sd_trial:>8.2f} {sd_pos:>7.2f} {in1:>6.0f} "
+            f"{e.mean():>+6.2f} {np.abs(e).mean():>6.2f} {sd_trial:>8.2f} {sd_pos:>7.2f} {in1:>6.0f} {in2:>6.0f} "
             f"{np.mean([r['cov_food'] for r in rs]):>5.3f} {np.mean([r['cov_tray'] for r in rs]):>5.3f} "
             f"{np.mean([r['matched_food'] for r in rs]):>6.3f}"
         )
     if all_e:
         a = np.abs(all_e)
         in1 = np.mean([abs(r["est"] - r["truth"]) <= r["sd"] for r in rows]) * 100
+        in2 = np.mean([abs(r["est"] - r["truth"]) <= 2 * r["sd"] for r in rows]) * 100
         print(
             f"{'ALL':<13} {len(rows):>3} {'':>6} {'':>6} {np.mean(all_e):>+6.2f} {a.mean():>6.2f} {'':>8} {'':>7} "
-            f"{in1:>6.0f} {np.mean([r['cov_food'] for r in rows]):>5.3f} "
+            f"{in1:>6.0f} {in2:>6.0f} {np.mean([r['cov_food'] for r in rows]):>5.3f} "
             f"{np.mean([r['cov_tray'] for r in rows]):>5.3f} {np.mean([r['matched_food'] for r in rows]):>6.3f}"
         )
     d = np.array([r["disp_sd"] for r in rows])
@@ -151,8 +159,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=4, help="captures per position")
     ap.add_argument("--seed", type=int, default=2027)
     ap.add_argument("--rigs", default="foodcam,phone")
-    ap.add_argument("--fills", default="ours,foodcam")
+    ap.add_argument(
+        "--fills",
+        default="ours,foodcam",
+        help="ours, foodcam (FOODCAM's Gaussian interpolation + median), none, or ours-platescale (ours with the "
+        "plate check alone setting the depth scale, as before the stereo scale prior)",
+    )
     ap.add_argument("--foods", default="", help="comma-separated subset of the five models")
+    ap.add_argument(
+        "--first-trials",
+        type=int,
+        default=0,
+        help="measure only the first N trials at each position of the --trials layout (the same captures as "
+        "the full run's first N; 0 = all)",
+    )
     ap.add_argument(
         "--labels",
         choices=("none", "true"),
@@ -165,14 +185,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {describe()}")
     print(
         f"settings: seed={args.seed}, labels={args.labels}, {args.positions} positions x {args.trials} trials "
-        "per model, models "
+        f"per model{f' (the first {args.first_trials} measured)' if args.first_trials else ''}, models "
         f"{args.foods or ','.join(F.FOODCAM_VOLUMES_ML)}, rigs {args.rigs}, fills {args.fills}, masks supplied; "
         "columns: sdTrial = mean sd of the error over trials at one position, sdPos = sd over positions of their "
-        "mean; in1sd = share within the reported volume_ml_sd; covF/covT = share of food / tray pixels with depth; matchF = share of "
+        "mean; in1sd / in2sd = share of truths within 1 / 2 reported volume_ml_sd (a calibrated sd covers 68 / 95 %); "
+        "covF/covT = share of food / tray pixels with depth; matchF = share of "
         "food pixels matched (not filled)"
     )
     labels = tuple(x for x in args.foods.split(",") if x)
     layout = F.table4_layout(args.seed, args.positions, args.trials, labels=labels)
+    if args.first_trials:
+        layout = [t for t in layout if t.trial < args.first_trials]
     yaw = float(np.random.default_rng(args.seed).uniform(0, 2 * np.pi))
     rigs = {"foodcam": FOODCAM, "phone": PHONE}
     fills = tuple(args.fills.split(","))

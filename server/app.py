@@ -26,7 +26,7 @@ from core.errors import FoodvolError, TooManyRequests
 from core.threads import limit_numeric_threads
 from nutrient_db.bundle import ensure_loaded
 from nutrient_db.repository import FoodRepository
-from server.api import bowls, captures, corrections, exports, foods, health, meals, results, tokens
+from server.api import bowls, captures, corrections, exports, foods, health, meals, results, stereo_calibrations, tokens
 from server.blob_gc import sweep_orphans
 from server.blobs import BlobStore, LocalBlobStore
 from server.db.session import make_engine, make_session_factory, migrate
@@ -329,6 +329,7 @@ def create_app(settings: Settings | None = None, *, pipeline=None) -> FastAPI:
     app.include_router(corrections.router)
     app.include_router(meals.router)
     app.include_router(exports.router)
+    app.include_router(stereo_calibrations.router)
     app.include_router(tokens.router)
     mount_ui(app)  # the researchers' pages at /ui/ (not in the OpenAPI document)
     _document_body_errors(app)
