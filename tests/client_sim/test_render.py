@@ -20,7 +20,9 @@ def plate_scene(plate_z: float, radius: float = 0.5, extra=()) -> SimScene:
     """A table (z = 0) and a wide flat plate surface at height plate_z."""
     prims = [Disc(obj=0, material=0, z=0.0), Disc(obj=100, material=1, z=plate_z, r_out=radius), *extra]
     scene = Scene(prims, [M.TABLE_MATERIALS[2], M.PLATE_MATERIALS[3]])
-    refs = [{"label": "plate", "obj": 100, "type": "plate", "diameter_mm": 2e3 * radius}]
+    # the surface is wider than any plate; these tests read its depth, not its declared size,
+    # which only has to pass the metadata's plausibility check
+    refs = [{"label": "plate", "obj": 100, "type": "plate", "diameter_mm": min(2e3 * radius, 600.0)}]
     return SimScene(scene, [], refs, plate_z, np.array([0.0, 0.0, plate_z]), radius)
 
 
