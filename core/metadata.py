@@ -135,7 +135,7 @@ class StereoMeta(_Strict):
     intrinsics: IntrinsicsIn | None = None
     width: int = Field(ge=MIN_SIDE_PX["stereo"], le=8192)
     height: int = Field(ge=MIN_SIDE_PX["stereo"], le=8192)
-    calibration_id: str | None = Field(default=None, min_length=1, max_length=128)
+    calibration_id: Text | None = Field(default=None, min_length=1, max_length=128)
 
     @model_validator(mode="after")
     def _rectified_or_calibrated(self) -> StereoMeta:

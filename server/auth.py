@@ -128,9 +128,9 @@ def authenticate(session: Session, authorization: str | None) -> Principal:
 
 def principal_of_token_id(session: Session, token_id: str) -> Principal | None:
     """The Principal of a stored token by its row id (a signed web session names it), or None
-    when it is unknown or revoked."""
+    when it is unknown, revoked or expired."""
     row = session.get(ApiToken, token_id)
-    if row is None or row.revoked_at is not None:
+    if row is None or token_state(row) != "active":
         return None
     return Principal(token_id=row.id, role=row.role, study_id=row.study_id, device_id=row.device_id)
 

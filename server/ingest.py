@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import time
 import uuid
 from collections.abc import Callable
@@ -64,16 +63,28 @@ def validation_message(exc: ValidationError, prefix: str) -> str:
 # parser (Python's json recurses), and a megabyte holds thousands of clicked points.
 MAX_METADATA_DEPTH = 32
 MAX_METADATA_BYTES = 1024 * 1024
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
 
 
 def json_depth(raw: bytes) -> int:
-    """The deepest nesting of arrays and objects in a JSON text, counted without parsing it."""
-    brackets = np.frombuffer(re.sub(rb"[^\[\]{}]", b"", _JSON_STRING.sub(b"", raw)), dtype=np.uint8)
-    if brackets.size == 0:
+    """The deepest nesting of arrays and objects in a JSON text, counted without parsing it, in
+    one linear pass (a backtracking pattern for strings would take quadratic time on crafted
+    input): a quote ends or starts a string unless an odd run of backslashes precedes it, and
+    brackets inside strings do not count."""
+    b = np.frombuffer(raw, dtype=np.uint8)
+    if b.size == 0:
         return 0
-    steps = np.where((brackets == ord("[")) | (brackets == ord("{")), 1, -1)
-    return int(np.cumsum(steps).max())
+    idx = np.arange(b.size)
+    backslash = b == ord("\\")
+    last_other = np.maximum.accumulate(np.where(backslash, -1, idx))
+    run_before = np.empty(b.size, dtype=np.int64)
+    run_before[0] = 0
+    run_before[1:] = idx[:-1] - last_other[:-1]
+    quote = (b == ord('"')) & (run_before % 2 == 0)
+    in_string = (np.cumsum(quote) - quote) % 2 == 1
+    opening = ((b == ord("[")) | (b == ord("{"))) & ~in_string & ~quote
+    closing = ((b == ord("]")) | (b == ord("}"))) & ~in_string & ~quote
+    steps = opening.astype(np.int64) - closing.astype(np.int64)
+    return max(int(np.cumsum(steps).max()), 0)
 
 
 def parse_metadata(raw: bytes | str) -> tuple[CaptureMetadata, dict]:

@@ -31,6 +31,7 @@ from sqlalchemy import func, select, text, update
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
+from core.errors import Conflict
 from server.db.models import Capture, Result
 from server.processing import Processor
 
@@ -124,10 +125,12 @@ class CaptureQueue:
         return deferrer.defer(capture_pk=capture_pk, after=after)
 
     def reprocess(self, session: Session, capture: Capture) -> int:
-        """Queue a new run of a stored capture (it becomes `queued`), committed with its job."""
+        """Queue a new run of a stored capture (it becomes `queued`), committed with its job.
+        Conflict while a run is in progress (its result would settle the new job unseen)."""
+        if capture.status == "processing":
+            raise Conflict("this capture is being processed right now: wait for it to finish, then reprocess")
         after = newest_version(session, capture.id)
-        if capture.status != "processing":
-            capture.status = "queued"
+        capture.status = "queued"
         job_id = self.defer(session, capture.id, after=after)
         session.commit()
         return job_id

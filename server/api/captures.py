@@ -194,9 +194,8 @@ def get_masks_png(
     ] = "items",
     result_version: VersionQ = None,
 ):
-    """16-bit PNG at the working resolution (the rgb's, downscaled to FOODVOL_WORKING_PIXELS if
-    larger): pixel = the item's mask_index (0 = none), or with layer=references the k-th plate
-    or bowl found."""
+    """16-bit PNG at rgb resolution: pixel = the item's mask_index (0 = none), or with
+    layer=references the k-th plate or bowl found."""
     capture = _readable_capture(session, principal, id)
     result = _result(session, capture, result_version)
     data = processor.artefact(result, "item_labels" if layer == "items" else "reference_labels")

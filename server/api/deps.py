@@ -72,11 +72,13 @@ def get_principal(
     authorization = request.headers.get("authorization")
     throttle = request.app.state.auth_throttle
     client = request.client.host if request.client else "unknown"
-    throttle.check(client)
     try:
         with request.app.state.session_factory() as session:
             return authenticate(session, authorization)
     except Unauthorized:
+        # Only refusals are slowed: a valid token always gets through, so clients sharing an
+        # address (a proxy, NAT) cannot lock each other out by sending wrong ones.
+        throttle.check(client)
         if authorization:  # a token was presented and refused: a guess, or a revoked/expired one
             throttle.failed(client)
         raise

@@ -204,6 +204,7 @@ class StereoCalibrationRow(Base):
     calibrate` writes, as uploaded and validated (server/stereo_calibrations.py)."""
 
     __tablename__ = "stereo_calibrations"
+    __table_args__ = (Index("ix_stereo_calibrations_study", "study_id"),)
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
     name: Mapped[str | None] = mapped_column(String(256))

@@ -34,8 +34,9 @@ DEPTH_BYTES_PER_PIXEL = {"raw_u16le_mm": 2, "raw_depth16": 2, "raw_f32le_m": 4}
 # resolution whatever the upload (server.pipeline.working), so more pixels would only cost
 # decoding memory.
 DEFAULT_MAX_IMAGE_PIXELS = 4032 * 3024
-# The finest phone depth is a 640 x 480 time-of-flight map; the per-item stages scale with it.
-DEFAULT_MAX_DEPTH_PIXELS = 640 * 480
+# A RealSense in its common 848 x 480 mode (phones send at most 640 x 480); the per-item stages
+# scale with it.
+DEFAULT_MAX_DEPTH_PIXELS = 848 * 480
 
 # The multipart parts of POST /v1/captures besides `metadata` (API.md), and what each holds.
 PARTS: dict[str, str] = {

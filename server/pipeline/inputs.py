@@ -78,3 +78,5 @@ class CaptureInputs:
     gravity: tuple[float, float, float] | None = None
     # (rim_points (n, 2), level_points (n, 2)) rgb pixels clicked on a bowl capture, or None
     bowl_observation: tuple[np.ndarray, np.ndarray] | None = None
+    # (width, height) of the rgb as uploaded, when the working resolution is smaller
+    upload_size: tuple[int, int] | None = None

@@ -59,6 +59,7 @@ from server.pipeline.shapes import shape_prior
 from server.pipeline.stereo import StereoParams
 from server.pipeline.support import Support, SupportParams, fit_support
 from server.pipeline.uncertainty import ItemVolume, UncertaintyParams, item_volume
+from server.pipeline.working import to_upload_frame
 
 
 @dataclass(frozen=True)
@@ -124,7 +125,13 @@ def run_pipeline(
     bowl, levels, positions = None, (), None
     if inputs.reference.type == "bowl":
         with timer("bowl"):
-            outcome = bowl_volumes(inputs, found, params.bowl)
+            # a stereo capture's depth is the triangulated map, not a depth part
+            seen = inputs
+            if depth is not None and inputs.depth_m is None:
+                seen = dataclasses.replace(
+                    inputs, depth_m=depth.depth_m, depth_intrinsics=depth.intrinsics, confidence=depth.confidence
+                )
+            outcome = bowl_volumes(seen, found, params.bowl)
         volumes, bowl, levels = outcome.volumes, outcome.bowl, outcome.levels
         reference = {"type": "bowl", "bowl_id": inputs.reference.bowl_id}
         quality = Quality(
@@ -132,7 +139,7 @@ def run_pipeline(
             stability=None,
             warnings=tuple(outcome.fill.warnings),
         )
-        scale, depth_used = DepthScale(relative_sd=0.0), None
+        scale, depth_used = DepthScale(relative_sd=0.0), None if depth is None else depth.depth_m
     elif depth is None:
         volumes, reference, quality = _rgb_only(inputs, found)
         scale, depth_used = DepthScale(), None
@@ -211,7 +218,7 @@ def run_pipeline(
             depth_used_m=depth_used,
             overlay_rgb=draw_overlay(inputs.rgb, labels, [r.to_dict() for r in results], levels=levels),
         )
-    return PipelineOutput(
+    output = PipelineOutput(
         items=results,
         reference=reference,
         quality=quality,
@@ -222,6 +229,7 @@ def run_pipeline(
         artefacts=artefacts,
         timings_ms=timer.ms,
     )
+    return to_upload_frame(output, inputs)
 
 
 def _measure_item(

@@ -7,7 +7,7 @@ intrinsics, the items' taps and boxes, a bowl's clicked rim and level points. Pi
 sit at integer coordinates (core.camera), so a coordinate maps as u' = (u + 1/2) s - 1/2 for a
 scale s. Depth is left at its own resolution (its own intrinsics; bounded by its own limit).
 
-Pure: CaptureInputs in, CaptureInputs out.
+The result is mapped back to the upload's pixels (to_upload_frame). Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 
 from core.camera import Intrinsics
 from server.pipeline.inputs import CaptureInputs, ItemHint, StereoPair
+from server.pipeline.result import PipelineOutput
 
 # 1280 x 960: the segmenter sees a few hundred pixels a side, and phone depth (256x192 to
 # 640x480) is far coarser, so finer rgb adds memory and time, not accuracy.
@@ -92,4 +93,27 @@ def to_working(inputs: CaptureInputs, max_pixels: int = DEFAULT_WORKING_PIXELS) 
         items=tuple(_hint(i, sx, sy) for i in inputs.items),
         stereo=stereo,
         bowl_observation=bowl_observation,
+        upload_size=(w, h),
     )
+
+
+def to_upload_frame(output: PipelineOutput, inputs: CaptureInputs) -> PipelineOutput:
+    """The result in the uploaded rgb's pixels (API.md: masks at rgb resolution, boxes in rgb
+    pixels): label images scaled up by nearest label, item boxes (pixel edges) scaled. The
+    overlay stays a picture at the working resolution. The same object when nothing was scaled."""
+    if inputs.upload_size is None:
+        return output
+    w, h = inputs.upload_size
+    wh, ww = inputs.rgb.shape[:2]
+    sx, sy = w / ww, h / wh
+
+    def up(labels: np.ndarray | None) -> np.ndarray | None:
+        return None if labels is None else cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
+
+    def box(b: tuple[float, ...]) -> tuple[float, ...]:
+        return tuple(float(v) * (sx if k % 2 == 0 else sy) for k, v in enumerate(b)) if len(b) == 4 else b
+
+    a = output.artefacts
+    artefacts = dataclasses.replace(a, item_labels=up(a.item_labels), reference_labels=up(a.reference_labels))
+    items = tuple(dataclasses.replace(i, box=box(i.box)) for i in output.items)
+    return dataclasses.replace(output, items=items, artefacts=artefacts)

@@ -8,7 +8,9 @@ import numpy as np
 
 from core.camera import Intrinsics
 from server.pipeline.inputs import CaptureInputs, ItemHint
-from server.pipeline.working import scale_intrinsics, to_working, working_size
+from server.pipeline.masks import mask_box
+from server.pipeline.result import Artefacts, ItemResult, PipelineOutput, Quality
+from server.pipeline.working import scale_intrinsics, to_upload_frame, to_working, working_size
 
 
 def test_working_size_keeps_the_aspect_within_the_budget():
@@ -55,3 +57,35 @@ def test_taps_boxes_and_masks_stay_together():
     assert inputs.masks.shape == (h, w)  # the input is not changed
     small = CaptureInputs(rgb=np.zeros((480, 640, 3), np.uint8), rgb_intrinsics=scale_intrinsics(k, 640, 480))
     assert to_working(small, 1000 * 750) is small
+
+
+def test_results_come_back_in_the_uploaded_pixels():
+    """masks.png at rgb resolution and boxes in rgb pixels (API.md), whatever the working size."""
+    h, w = 3000, 4000
+    masks = np.zeros((h, w), np.uint16)
+    masks[1000:1400, 500:900] = 1
+    k = Intrinsics(fx=3600.0, fy=3600.0, cx=1999.5, cy=1499.5, width=w, height=h)
+    inputs = CaptureInputs(rgb=np.zeros((h, w, 3), np.uint8), rgb_intrinsics=k, masks=masks)
+    work = to_working(inputs, 1000 * 750)
+    assert work.upload_size == (w, h)
+    x0, y0, x1, y1 = mask_box(work.masks == 1)
+    output = PipelineOutput(
+        items=(ItemResult(mask_index=1, box=(x0, y0, x1, y1)),),
+        reference={"type": "plate"},
+        quality=Quality(valid_depth_fraction=None, stability=None),
+        artefacts=Artefacts(item_labels=work.masks, reference_labels=np.zeros_like(work.masks)),
+    )
+    back = to_upload_frame(output, work)
+    assert back.artefacts.item_labels.shape == (h, w) and back.artefacts.reference_labels.shape == (h, w)
+    assert (back.artefacts.item_labels == masks).mean() > 0.999
+    np.testing.assert_allclose(back.items[0].box, (500, 1000, 900, 1400), atol=1e-9)
+    assert (
+        to_upload_frame(
+            output,
+            to_working(
+                CaptureInputs(rgb=np.zeros((480, 640, 3), np.uint8), rgb_intrinsics=scale_intrinsics(k, 640, 480)),
+                1000 * 750,
+            ),
+        )
+        is output
+    )

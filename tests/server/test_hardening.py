@@ -9,6 +9,7 @@ import csv
 import io
 import json
 import threading
+import time
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -19,7 +20,7 @@ from core.errors import Conflict, InvalidInput
 from server.app import create_app
 from server.auth import Principal, create_token
 from server.db.models import ApiToken, Capture, Result
-from server.ingest import ingest_capture
+from server.ingest import ingest_capture, json_depth
 from server.processing import Processor
 from server.settings import Settings
 from tests.server.test_captures import _png_header_only, assert_error, capture_for, n_captures, post
@@ -303,8 +304,10 @@ def test_repeated_failed_authentication_is_slowed(tmp_path):
         r = client.get("/v1/results", headers={"Authorization": "Bearer fv_guess-more"})
         assert_error(r, 429, "too_many_requests")
         assert 1 <= int(r.headers["Retry-After"]) <= settings.auth_window_s
-        # Throttled means not looked up at all, for the rest of the window.
-        assert client.get("/v1/results", headers=good).status_code == 429
+        # A valid token still gets through: clients behind one address (a proxy, NAT) cannot
+        # lock each other out by sending wrong tokens.
+        assert client.get("/v1/results", headers=good).status_code == 200
+        assert_error(client.get("/v1/results", headers={"Authorization": "Bearer fv_x"}), 429, "too_many_requests")
 
 
 # ------------------------------------------------------------------------- 6. 500s on bad input
@@ -318,6 +321,16 @@ def test_deeply_nested_metadata_is_422(api, ids, device, levels):
     r = api.client.post("/v1/captures", files=files, headers=device)
     assert_error(r, 422, "invalid_metadata")
     assert "nests" in r.json()["error"]["message"]
+
+
+def test_metadata_depth_is_counted_in_linear_time_on_crafted_strings():
+    """An unclosed string of escaped quotes made a backtracking pattern take minutes."""
+    crafted = b'{"x": "' + b'\\"' * 500_000
+    t0 = time.perf_counter()
+    assert json_depth(crafted) == 1
+    assert time.perf_counter() - t0 < 2.0
+    assert json_depth(b'{"a": [1, {"b": "x[{"}], "c": "q\\"[[["}') == 3
+    assert json_depth(b'{"s": "\\\\", "t": [[1]]}') == 3
 
 
 @pytest.mark.parametrize("field", ["participant_id", "capture_id", "meal_id", "device_id"])

@@ -34,7 +34,7 @@ def _store(tmp_path: Path, name: str, depth_size: tuple[int, int]) -> str:
 
 
 def test_the_worst_accepted_capture_has_bounded_memory_and_four_fit_four_bounds(tmp_path):
-    worst = _store(tmp_path, "worst", (640, 480))
+    worst = _store(tmp_path, "worst", (848, 480))
     # ARKit's 256x192 depth keeps four runs quick on two cores; the rgb and masks, which the
     # attack of issue 18 inflated, are the 12 MP maximum, as are the items.
     lidar = _store(tmp_path, "lidar", (256, 192))

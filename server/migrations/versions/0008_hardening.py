@@ -8,7 +8,7 @@ runs migrations with foreign keys off there, so the rebuild does not cascade int
 that reference captures.
 
 Revision ID: 0008
-Revises: 0007 (while issue 18 is developed; re-pointed at the newest revision when merged)
+Revises: 0007
 """
 
 from __future__ import annotations

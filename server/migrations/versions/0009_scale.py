@@ -3,8 +3,8 @@
 
 Each results filter (study, participant, device, since/until) is an equality on one column
 plus the (sort_at, id) order of the keyset pages: an index on (column, sort_at, id) serves it
-read backwards, newest first. The captures index on (status, received_at) serves the queue
-scans of the poll worker and of operators.
+read backwards, newest first. The captures index on the current result serves the join of an
+item to its capture.
 
 procrastinate's schema is created in the first schema of the search_path (its functions name
 their tables unqualified, so a worker connecting with the same search_path finds them). A

@@ -4,6 +4,7 @@ every page, without a browser. The browser tests (test_browser.py) cover what a 
 from __future__ import annotations
 
 import re
+from datetime import timedelta
 
 import pytest
 from sqlalchemy import update
@@ -75,6 +76,16 @@ def test_a_forged_expired_or_revoked_session_is_no_session(api, browser, study):
         s.execute(update(ApiToken).where(ApiToken.id == signer.read(good).token_id).values(revoked_at=utcnow()))
         s.commit()
     assert browser.get("/ui/captures", follow_redirects=False).status_code == 303  # revoking ends the session
+
+
+def test_a_session_ends_when_its_token_expires(api, browser, study):
+    assert sign_in(browser, _bearer(study["researcher"])).status_code == 303
+    token_id = api.app.state.ui_signer.read(browser.cookies.get(COOKIE)).token_id
+    assert browser.get("/ui/captures").status_code == 200
+    with api.app.state.session_factory() as s:
+        s.execute(update(ApiToken).where(ApiToken.id == token_id).values(expires_at=utcnow() - timedelta(seconds=1)))
+        s.commit()
+    assert browser.get("/ui/captures", follow_redirects=False).status_code == 303
 
 
 def test_sign_in_refuses_a_forged_form_other_roles_and_foreign_redirects(api, browser, study, ids):
