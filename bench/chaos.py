@@ -72,6 +72,7 @@ class Cluster:
             "FOODVOL_LEASE_S": "3",
             "FOODVOL_RECLAIM_INTERVAL_S": "1",
             "FOODVOL_BLOB_GC_GRACE_S": "5",
+            "FOODVOL_BLOB_GC_INTERVAL_S": "1",
         }
         if database_url:
             self.env["FOODVOL_DATABASE_URL"] = database_url

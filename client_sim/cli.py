@@ -102,7 +102,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     r = simsub.add_parser("run", help="post simulated captures to a server and record truth + responses as JSONL")
     r.add_argument("--server", required=True, help="base URL, e.g. http://127.0.0.1:8000")
-    r.add_argument("--token", required=True, help="a device token (foodvol token create --role device --device ID)")
+    r.add_argument(
+        "--token", required=True, help="a device token (foodvol token create --role device --device ID --study ID)"
+    )
     r.add_argument("--concurrency", type=int, default=4, help="phones posting in parallel (default 4)")
     r.add_argument(
         "--masks", action="store_true", help="upload the true masks and labels (skips the server's segmenter)"

@@ -13,6 +13,7 @@ import asyncio
 import functools
 import logging
 import re
+import time
 from contextlib import asynccontextmanager, suppress
 
 from fastapi import FastAPI, Request
@@ -241,20 +242,27 @@ def make_queue(settings: Settings):
     return CaptureQueue.from_settings(settings)
 
 
-def maintain(processor: Processor, settings: Settings) -> None:
+def maintain(processor: Processor, settings: Settings, *, sweep: bool = True) -> None:
     """Reclaim the captures whose run died (lease ended), run those the embedded default
-    stored but never ran (a crash between commit and run; workers take them otherwise), and
-    delete orphan blobs. At start-up and every reclaim_interval_s."""
+    stored but never ran (a crash between commit and run; workers take them otherwise), and,
+    with sweep, delete orphan blobs."""
     processor.reclaim()
     if settings.process_inline and not settings.job_queue:
         processor.process_queued(older_than_s=settings.lease_s)
-    sweep_orphans(processor.session_factory, processor.blobs, settings.blob_gc_grace_s)
+    if sweep:
+        sweep_orphans(processor.session_factory, processor.blobs, settings.blob_gc_grace_s)
 
 
 async def _maintenance_loop(processor: Processor, settings: Settings) -> None:
+    """maintain() at start-up and every reclaim_interval_s; the orphan sweep, which lists the
+    whole store, only every blob_gc_interval_s."""
+    swept_at = None
     while True:
+        sweep = swept_at is None or time.monotonic() - swept_at >= settings.blob_gc_interval_s
         try:
-            await asyncio.to_thread(maintain, processor, settings)
+            await asyncio.to_thread(maintain, processor, settings, sweep=sweep)
+            if sweep:
+                swept_at = time.monotonic()
         except Exception:  # the database may be down for a while: try again next time
             log.exception("maintenance (reclaim, orphan sweep) failed")
         await asyncio.sleep(settings.reclaim_interval_s)

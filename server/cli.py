@@ -55,6 +55,7 @@ def cmd_serve(args) -> int:
     if args.workers > 1:  # each process builds its app from the environment
         if args.data_dir:
             os.environ["FOODVOL_DATA_DIR"] = args.data_dir
+        cmd_migrate(args)  # once, before the processes start, so they do not race to migrate
         uvicorn.run(
             "server.app:create_app",
             factory=True,

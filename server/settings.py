@@ -115,6 +115,9 @@ class Settings(BaseSettings):
     # An unreferenced blob younger than this may belong to an upload still in flight: the
     # orphan sweep (`foodvol blobs gc`) leaves it.
     blob_gc_grace_s: float = Field(default=3600.0, ge=0.0)
+    # How often each server or worker process sweeps orphan blobs itself (`foodvol blobs gc`
+    # sweeps at once).
+    blob_gc_interval_s: float = Field(default=3600.0, gt=0.0)
 
     # Tests and bench.scale only: replace the pipeline with one that decodes nothing further and
     # measures nothing (no items, a warning), to count queue and storage costs alone. Never set

@@ -18,7 +18,16 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.templating import Jinja2Templates
 from pydantic import ValidationError
 
-from core.errors import Conflict, FoodvolError, Forbidden, InvalidInput, NotFound, NotImplementedYet, Unauthorized
+from core.errors import (
+    Conflict,
+    FoodvolError,
+    Forbidden,
+    InvalidInput,
+    NotFound,
+    NotImplementedYet,
+    TooManyRequests,
+    Unauthorized,
+)
 from server.api import captures as captures_api
 from server.api import exports as exports_api
 from server.api import results as results_api
@@ -149,10 +158,17 @@ def signin(
     nonce = request.cookies.get(SIGNIN_COOKIE)
     if not nonce or not secrets.compare_digest(csrf, signer.signin_csrf(nonce)):
         return _signin_page(request, signer, next, "The sign-in form had expired: sign in again.", 403)
+    throttle = request.app.state.auth_throttle
+    client = request.client.host if request.client else "unknown"
     try:
         principal = authenticate(session, f"Bearer {token.strip()}")
-    except Unauthorized:
-        return _signin_page(request, signer, next, "That token is unknown or revoked.", 401)
+    except Unauthorized as exc:
+        try:  # the API's limit on refused tokens: guesses here are slowed too
+            throttle.check(client)
+        except TooManyRequests as slow:
+            return _signin_page(request, signer, next, f"Too many refused tokens: {slow.message}", 429)
+        throttle.failed(client)
+        return _signin_page(request, signer, next, f"That token was refused: {exc.message}", 401)
     if principal.role not in UI_ROLES:
         return _signin_page(
             request,

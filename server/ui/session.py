@@ -21,6 +21,7 @@ import hmac
 import json
 import os
 import secrets
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,11 +94,18 @@ def load_key(settings: Settings) -> bytes:
     path = Path(settings.data_dir) / KEY_FILE
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
+        # Written whole under a temporary name, then linked into place: a server process
+        # starting beside this one sees no file or the whole key, never an empty one.
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".ui-secret-")
         try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        except FileExistsError:  # another worker made it first
-            pass
-        else:
             with os.fdopen(fd, "w") as f:
                 f.write(secrets.token_urlsafe(48))
+                f.flush()
+                os.fsync(f.fileno())
+            try:
+                os.link(tmp, path)
+            except FileExistsError:  # another process made it first: theirs is the key
+                pass
+        finally:
+            os.unlink(tmp)
     return path.read_text().strip().encode()

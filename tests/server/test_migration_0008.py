@@ -65,3 +65,30 @@ def test_upgrade_keeps_the_rows_that_reference_captures(backend, tmp_path):
             with engine.connect() as c:
                 assert c.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         engine.dispose()
+
+
+_TOKEN = (
+    "INSERT INTO api_tokens (id, token_sha256, role, study_id, device_id, created_at) "
+    "VALUES (:id, :sha, 'device', NULL, :device, '2026-12-01 12:00:00+00:00')"
+)
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_a_device_token_from_before_takes_the_one_study_its_captures_carry(backend, tmp_path):
+    with _url(backend, tmp_path) as url:
+        engine = make_engine(url)
+        config = alembic_config(engine)
+        command.upgrade(config, "0007")
+        t = "2026-12-01 12:00:00+00:00"
+        capture = _CAPTURE.replace("'dev'", ":device")
+        with engine.begin() as c:
+            for k, (device, study) in enumerate([("one", "s1"), ("one", "s1"), ("two", "s1"), ("two", "s2")]):
+                c.execute(text(capture), {"id": f"c{k}", "cid": f"k{k}", "device": device, "study": study, "t": t})
+            for device in ("one", "two", "none"):
+                c.execute(text(_TOKEN), {"id": device, "sha": device.ljust(64, "0"), "device": device})
+        command.upgrade(config, "0008")
+        with engine.begin() as c:
+            studies = dict(c.execute(text("SELECT id, study_id FROM api_tokens")).all())
+        # one study: bound to it; two studies, or no capture: left for a new token
+        assert studies == {"one": "s1", "two": None, "none": None}
+        engine.dispose()

@@ -32,6 +32,21 @@ def upgrade() -> None:
         batch.create_unique_constraint("uq_captures_study_device_capture", ["study_id", "device_id", "capture_id"])
     op.create_index("ix_captures_status_received", "captures", ["status", "received_at"])
     op.add_column("api_tokens", sa.Column("expires_at", TZ))
+    # A device token made before tokens were bound to a study takes the study its device's
+    # captures carry, when they all carry one and the same; the rest must be made again
+    # (authentication says how).
+    op.execute(
+        """
+        UPDATE api_tokens SET study_id = (
+            SELECT MIN(c.study_id) FROM captures c WHERE c.device_id = api_tokens.device_id
+        )
+        WHERE role = 'device' AND study_id IS NULL AND device_id IS NOT NULL
+          AND (SELECT COUNT(DISTINCT c.study_id) FROM captures c WHERE c.device_id = api_tokens.device_id) = 1
+          AND NOT EXISTS (
+            SELECT 1 FROM captures c WHERE c.device_id = api_tokens.device_id AND c.study_id IS NULL
+          )
+        """
+    )
 
 
 def downgrade() -> None:

@@ -98,7 +98,7 @@ def test_without_a_session_a_page_redirects_to_sign_in_and_back(live, chrome, sh
 
     chrome.find_element(By.ID, "token").send_keys("fv_not-a-token" + Keys.ENTER)
     wait_for(chrome, lambda d: css(d, "#signin-error"), "the error")
-    assert "unknown or revoked" in chrome.find_element(By.ID, "signin-error").text
+    assert "refused" in chrome.find_element(By.ID, "signin-error").text
     device = server.token("device", a.study_id, "another-phone")
     chrome.find_element(By.ID, "token").send_keys(device + Keys.ENTER)
     wait_for(chrome, lambda d: "device token cannot sign in" in d.page_source, "the device token refused")
