@@ -193,7 +193,10 @@ def test_a_killed_workers_capture_is_taken_by_another_and_stored_once(api, ids):
     with api.app.state.session_factory() as s:
         s.execute(update(Capture).where(Capture.id == pk).values(claimed_by=run))
         s.commit()
-    assert _worker(api).process_queued() == 1
+    # (the database is shared with other tests, which may leave queued captures of their own)
+    assert _worker(api).process_queued() >= 1
+    with api.app.state.session_factory() as s:
+        assert s.get(Capture, pk).status == "done"
     # The first worker wakes up and finishes: it lost its lease, so its result is dropped.
     assert slow._run(pk, run, None, None) == "done"
     assert _results(api, pk) == 1
