@@ -36,14 +36,22 @@ FOV_DEG = (5.0, 150.0)
 MIN_SIDE_PX = {"rgb": 64, "depth": 16, "stereo": 64}
 
 
+def control_char_at(text: str) -> int | None:
+    """The position of the first control character or lone surrogate in text, or None."""
+    for k, ch in enumerate(text):
+        if unicodedata.category(ch) in ("Cc", "Cs"):
+            return k
+    return None
+
+
 def check_text(value: str) -> str:
     """Refuse control characters (NUL, newlines, escapes: they break storage, logs and CSV
     cells) and lone surrogates (not encodable as UTF-8)."""
-    for k, ch in enumerate(value):
-        if unicodedata.category(ch) in ("Cc", "Cs"):
-            raise ValueError(
-                f"contains the control character U+{ord(ch):04X} at position {k}: send printable text only"
-            )
+    k = control_char_at(value)
+    if k is not None:
+        raise ValueError(
+            f"contains the control character U+{ord(value[k]):04X} at position {k}: send printable text only"
+        )
     return value
 
 

@@ -135,6 +135,36 @@ def principal_of_token_id(session: Session, token_id: str) -> Principal | None:
     return Principal(token_id=row.id, role=row.role, study_id=row.study_id, device_id=row.device_id)
 
 
+def read_study(principal: Principal, study_id: str | None) -> str | None:
+    """The study a read is limited to: a researcher's or device's own (Forbidden for another;
+    a device also reads only its own device's), an admin's filter (None: every study)."""
+    if principal.role in ("researcher", "device"):
+        if study_id is not None and study_id != principal.study_id:
+            raise Forbidden(f"this {principal.role} token reads study {principal.study_id!r} only, not {study_id!r}")
+        return principal.study_id
+    return study_id
+
+
+def registry_study(principal: Principal, study_id: str | None, what: str) -> str | None:
+    """The study a registry entry (a bowl, a stereo calibration) joins: a researcher's own
+    (Forbidden for another), an admin's choice (None: shared by every study)."""
+    if principal.role == "admin":
+        return study_id
+    if study_id is not None and study_id != principal.study_id:
+        raise Forbidden(
+            f"this researcher token belongs to study {principal.study_id!r} and cannot register {what} in "
+            f"study {study_id!r}: leave study_id out (it joins your study) or use an admin token"
+        )
+    return principal.study_id
+
+
+def can_read_registry(principal: Principal, study_id: str | None) -> bool:
+    """A registry entry of study_id is read within its study; one of no study by everyone."""
+    if principal.role == "admin" or study_id is None:
+        return True
+    return principal.study_id is not None and principal.study_id == study_id
+
+
 def can_read_capture(principal: Principal, capture: Capture) -> bool:
     if principal.role == "admin":
         return True

@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 
 from core.camera import Intrinsics
 from core.errors import DegenerateGeometry, Forbidden, InvalidInput, NotFound
-from server.auth import Principal
+from server.auth import Principal, can_read_registry, registry_study
 from server.blobs import BlobStore, strip_metadata
 from server.db.models import Bowl
 from server.pipeline.bowl_ruler import BowlMeasurement, reconstruct, reconstruct_paper, validate_observation
@@ -122,17 +122,6 @@ def measure(
     return measure_empty_bowl(rgb, K_rgb, depth_m, K_d, gravity=req.gravity, confidence=conf)
 
 
-def _study_for(principal: Principal, req: BowlRequest) -> str | None:
-    if principal.role == "admin":
-        return req.study_id
-    if req.study_id is not None and req.study_id != principal.study_id:
-        raise Forbidden(
-            f"this researcher token belongs to study {principal.study_id!r} and cannot register bowls in "
-            f"study {req.study_id!r}: leave study_id out (the bowl joins your study) or use an admin token"
-        )
-    return principal.study_id
-
-
 def register_bowl(
     session: Session,
     blobs: BlobStore,
@@ -144,7 +133,7 @@ def register_bowl(
     """Validate, measure and store a bowl; return its registry entry (BowlOut as a dict).
     Nothing is stored when the request is refused or the bowl cannot be measured."""
     req, doc = parse_request(raw)
-    study_id = _study_for(principal, req)
+    study_id = registry_study(principal, req.study_id, "bowls")
     try:
         m = measure(req, parts, max_image_pixels)
     except DegenerateGeometry as exc:  # the input described no bowl: the caller's to fix
@@ -179,17 +168,11 @@ def register_bowl(
     return bowl_out(row)
 
 
-def can_read_bowl(principal: Principal, bowl: Bowl) -> bool:
-    if principal.role == "admin" or bowl.study_id is None:
-        return True
-    return principal.study_id is not None and principal.study_id == bowl.study_id
-
-
 def readable_bowl(session: Session, principal: Principal, bowl_id: str) -> Bowl:
     row = session.get(Bowl, bowl_id) if len(bowl_id) <= 36 else None
     if row is None:
         raise NotFound(f"no bowl with id {bowl_id!r}: use the 'id' returned by POST /v1/bowls")
-    if not can_read_bowl(principal, row):
+    if not can_read_registry(principal, row.study_id):
         raise Forbidden("this token may not read this bowl: bowls are read within their study")
     return row
 

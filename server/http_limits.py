@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import asyncio
 import time
-import unicodedata
 from urllib.parse import unquote
 
 from starlette.exceptions import HTTPException
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from core.metadata import control_char_at
 
 
 class HeaderTimeoutH11(H11Protocol):
@@ -109,13 +110,6 @@ class ReadDeadlineMiddleware:
         await self.app(scope, deadline_receive, send)
 
 
-def _control_char(text: str) -> int | None:
-    for k, ch in enumerate(text):
-        if unicodedata.category(ch) in ("Cc", "Cs"):
-            return k
-    return None
-
-
 class PrintableUrlMiddleware:
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -126,7 +120,7 @@ class PrintableUrlMiddleware:
                 ("path", scope.get("path", "")),
                 ("query", unquote(scope.get("query_string", b"").decode("latin-1"), errors="replace")),
             ):
-                at = _control_char(text)
+                at = control_char_at(text)
                 if at is not None:
                     response = JSONResponse(
                         {

@@ -73,18 +73,18 @@ def json_depth(raw: bytes) -> int:
     b = np.frombuffer(raw, dtype=np.uint8)
     if b.size == 0:
         return 0
-    idx = np.arange(b.size)
+    idx = np.arange(b.size, dtype=np.int32)  # a megabyte at most (MAX_METADATA_BYTES)
     backslash = b == ord("\\")
     last_other = np.maximum.accumulate(np.where(backslash, -1, idx))
-    run_before = np.empty(b.size, dtype=np.int64)
+    run_before = np.empty(b.size, dtype=np.int32)
     run_before[0] = 0
     run_before[1:] = idx[:-1] - last_other[:-1]
     quote = (b == ord('"')) & (run_before % 2 == 0)
-    in_string = (np.cumsum(quote) - quote) % 2 == 1
+    in_string = (np.cumsum(quote, dtype=np.int32) - quote) % 2 == 1
     opening = ((b == ord("[")) | (b == ord("{"))) & ~in_string & ~quote
     closing = ((b == ord("]")) | (b == ord("}"))) & ~in_string & ~quote
-    steps = opening.astype(np.int64) - closing.astype(np.int64)
-    return max(int(np.cumsum(steps).max()), 0)
+    steps = opening.astype(np.int32) - closing.astype(np.int32)
+    return max(int(np.cumsum(steps, dtype=np.int32).max()), 0)
 
 
 def parse_metadata(raw: bytes | str) -> tuple[CaptureMetadata, dict]:

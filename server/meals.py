@@ -34,8 +34,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from core.errors import Conflict, Forbidden, InvalidInput, NotFound
-from server.auth import Principal
+from core.errors import Conflict, InvalidInput, NotFound
+from server.auth import Principal, read_study
 from server.db.models import Capture, utc
 from server.pipeline.meal_match import IMAGE, METRIC, MatchParams, match_items
 
@@ -134,14 +134,8 @@ def zone(name: str) -> ZoneInfo:
 def scope_where(principal: Principal, study_id: str | None):
     """SQL conditions for the captures the caller may see (as /v1/results), and the study."""
     conds = []
-    if principal.role == "researcher":
-        if study_id is not None and study_id != principal.study_id:
-            raise Forbidden(f"this researcher token reads study {principal.study_id!r} only, not {study_id!r}")
-        study_id = principal.study_id
+    study_id = read_study(principal, study_id)
     if principal.role == "device":  # its own (study, device) pair, never the device id alone
-        if study_id is not None and study_id != principal.study_id:
-            raise Forbidden(f"this device token reads study {principal.study_id!r} only, not {study_id!r}")
-        study_id = principal.study_id
         conds.append(Capture.device_id == principal.device_id)
     if study_id is not None:
         conds.append(Capture.study_id == study_id)

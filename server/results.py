@@ -19,8 +19,8 @@ from datetime import datetime
 from sqlalchemy import select, tuple_
 from sqlalchemy.orm import Session, sessionmaker
 
-from core.errors import Forbidden, InvalidInput
-from server.auth import Principal
+from core.errors import InvalidInput
+from server.auth import Principal, read_study
 from server.db.models import Capture, Result, ResultItem, utc
 from server.pipeline.result import ITEM_COLUMNS
 from server.schemas import ROW_CAPTURE_FIELDS, ROW_RESULT_FIELDS
@@ -39,14 +39,8 @@ class Filters:
         since: datetime | None,
         until: datetime | None,
     ) -> None:
-        if principal.role == "researcher":
-            if study_id is not None and study_id != principal.study_id:
-                raise Forbidden(f"this researcher token reads study {principal.study_id!r} only, not {study_id!r}")
-            study_id = principal.study_id
-        if principal.role == "device":  # its own (study, device) pair, never the device id alone
-            if study_id is not None and study_id != principal.study_id:
-                raise Forbidden(f"this device token reads study {principal.study_id!r} only, not {study_id!r}")
-            study_id = principal.study_id
+        study_id = read_study(principal, study_id)
+        # a device reads its own (study, device) pair, never the device id alone
         self.device_id = principal.device_id if principal.role == "device" else None
         self.study_id, self.participant_id = study_id, participant_id
         self.since, self.until = utc(since), utc(until)

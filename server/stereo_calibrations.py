@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 
 from core.errors import Forbidden, InvalidInput, NotFound
 from core.metadata import CaptureMetadata
-from server.auth import Principal
+from server.auth import Principal, can_read_registry, registry_study
 from server.db.models import StereoCalibrationRow
 from server.pipeline.stereo_calibration import StereoCalibration
 
@@ -52,17 +52,6 @@ def parse_calibration(raw: bytes | str) -> tuple[StereoCalibration, dict]:
     return cal, cal.to_json()
 
 
-def _study_for(principal: Principal, study_id: str | None) -> str | None:
-    if principal.role == "admin":
-        return study_id
-    if study_id is not None and study_id != principal.study_id:
-        raise Forbidden(
-            f"this researcher token belongs to study {principal.study_id!r} and cannot register calibrations in "
-            f"study {study_id!r}: leave study_id out (the calibration joins your study) or use an admin token"
-        )
-    return principal.study_id
-
-
 def register_calibration(
     session: Session, principal: Principal, raw: bytes | str, name: str | None = None, study_id: str | None = None
 ) -> dict:
@@ -73,7 +62,7 @@ def register_calibration(
     row = StereoCalibrationRow(
         id=str(uuid.uuid4()),
         name=name,
-        study_id=_study_for(principal, study_id),
+        study_id=registry_study(principal, study_id, "calibrations"),
         created_at=datetime.now(UTC),
         calibration=doc,
     )
@@ -82,19 +71,13 @@ def register_calibration(
     return calibration_out(row)
 
 
-def can_read(principal: Principal, row: StereoCalibrationRow) -> bool:
-    if principal.role == "admin" or row.study_id is None:
-        return True
-    return principal.study_id is not None and principal.study_id == row.study_id
-
-
 def readable_calibration(session: Session, principal: Principal, calibration_id: str) -> StereoCalibrationRow:
     row = session.get(StereoCalibrationRow, calibration_id) if len(calibration_id) <= 36 else None
     if row is None:
         raise NotFound(
             f"no stereo calibration with id {calibration_id!r}: use the 'id' returned by POST /v1/stereo/calibrations"
         )
-    if not can_read(principal, row):
+    if not can_read_registry(principal, row.study_id):
         raise Forbidden("this token may not read this stereo calibration: calibrations are read within their study")
     return row
 
