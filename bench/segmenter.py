@@ -137,8 +137,8 @@ def item_records(cap, seg: OnnxSegmenter) -> tuple[list[dict], Segmentation]:
     for g, label in enumerate(gt_labels):
         p = paired.get(g)
 
-        def rel(ml: float, truth: float = truth_ml[g]) -> float:
-            return abs(ml - truth) / truth
+        def rel(ml: float | None, truth: float = truth_ml[g]) -> float:
+            return float("nan") if ml is None else abs(ml - truth) / truth  # None: not measured (e.g. out of view)
 
         records.append(
             {

@@ -77,11 +77,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--version", help="model_version written into the metadata (default: from the checkpoint)")
     p.add_argument(
+        "--full-size-masks",
+        action="store_true",
+        help="masks upsampled to the input's size inside the graph (torchvision's contract); by default they "
+        "come on the mask features' grid and the server resizes the ones it keeps, which is several times faster",
+    )
+    p.add_argument(
         "--val-sim",
         type=Path,
         help="validation cache (not the test scenes): choose the score threshold on it and write it into the metadata",
     )
     p.add_argument("--val-limit", type=int, help="use at most this many validation scenes")
+    p.add_argument(
+        "--threshold-from",
+        type=Path,
+        help="instead of --val-sim: take the score threshold (and what it was chosen on) from an earlier "
+        "export of the same checkpoint, e.g. when only the graph's output format changes",
+    )
     p.add_argument(
         "--val-painted",
         type=int,
@@ -212,7 +224,7 @@ def cmd_export(args) -> int:
         or f"foodseg-{ckpt['data']['fingerprint']}-{ckpt.get('iterations_done', ckpt['train']['iterations'])}it"
     )
     extra = {"training": json.dumps({"data": ckpt["data"], "train": ckpt["train"], "seconds": ckpt["seconds"]})}
-    export_onnx(net, args.out, model_version=version, extra_metadata=extra)
+    export_onnx(net, args.out, model_version=version, extra_metadata=extra, full_size_masks=args.full_size_masks)
     print(f"exported {args.out} ({args.out.stat().st_size / 1e6:.2f} MB), version {version}, onnxruntime matches torch")
     if args.val_sim:
         from models.data import read_sim_cache
@@ -241,6 +253,17 @@ def cmd_export(args) -> int:
             },
         )
         print(f"wrote score_threshold {threshold:g} into {args.out}")
+    elif args.threshold_from:
+        import onnx
+
+        from models.export import set_metadata
+
+        earlier = {p.key: p.value for p in onnx.load(str(args.threshold_from), load_external_data=False).metadata_props}
+        if "score_threshold" not in earlier:
+            raise SystemExit(f"{args.threshold_from} has no score_threshold in its metadata")
+        kept = {k: earlier[k] for k in ("score_threshold", "score_threshold_source") if k in earlier}
+        set_metadata(args.out, kept)
+        print(f"wrote score_threshold {kept['score_threshold']} (from {args.threshold_from}) into {args.out}")
     return 0
 
 

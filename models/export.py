@@ -1,7 +1,8 @@
 """Export a FoodSeg checkpoint to ONNX with its I/O contract in metadata_props.
 
 The file is self-describing: `labels` (JSON list, index = class id), `model_version`,
-`input_name`, `input_size` (the internal resolution the graph resizes to), `config`, and
+`input_name`, `input_size` (the internal resolution the graph resizes to), `mask_size` (`input`:
+masks at the input's H x W; `features`: on the mask features' grid, for the caller to resize), `config`, and
 `score_threshold` (the recommended operating threshold, chosen on a validation split with
 models.evaluate.choose_score_threshold and written with set_metadata) when one was chosen.
 After export, onnxruntime's outputs are checked against torch on a test image, and a
@@ -53,16 +54,19 @@ def export_onnx(
     extra_metadata: dict[str, str] | None = None,
     check_size: tuple[int, int] = (480, 640),
     atol: float = 1e-3,
+    full_size_masks: bool = False,
 ) -> Path:
     """Trace `net` with its post-processing into `out_path` and verify it with onnxruntime.
 
     check_size : (H, W) of the random test image used for the torch-vs-onnxruntime check.
+    full_size_masks : masks at the input's (H, W), as a torchvision export gives them; by default
+        they come on the mask features' grid and OnnxSegmenter resizes the ones it keeps.
     Raises RuntimeError if the two disagree by more than `atol` on scores or masks.
     """
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     cfg = net.cfg
-    wrapper = FoodSegExport(net).eval()
+    wrapper = FoodSegExport(net, full_size_masks=full_size_masks).eval()
     example = torch.rand(3, cfg.input_h, cfg.input_w, generator=torch.Generator().manual_seed(0))
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter (dynamo=False) is deprecated but traces this graph exactly.
@@ -73,7 +77,10 @@ def export_onnx(
             str(out_path),
             input_names=["image"],
             output_names=list(output_names(cfg)),
-            dynamic_axes={"image": {1: "height", 2: "width"}, "masks": {2: "height", 3: "width"}},
+            dynamic_axes={
+                "image": {1: "height", 2: "width"},
+                **({"masks": {2: "height", 3: "width"}} if full_size_masks else {}),
+            },
             opset_version=17,
             dynamo=False,
         )
@@ -84,6 +91,7 @@ def export_onnx(
         "input_name": "image",
         "input_size": json.dumps([cfg.input_h, cfg.input_w]),
         "input_format": "float32 (3, H, W) RGB in 0..1, any H and W",
+        "mask_size": "input" if full_size_masks else "features",
         "config": cfg.to_json(),
         "architecture": "FoodSeg: CenterNet heatmap + CondInst dynamic masks, Matrix NMS in graph"
         + (", class-agnostic detection with a mask-pooled food classifier" if cfg.agnostic else ""),

@@ -248,12 +248,19 @@ def preprocess(image: torch.Tensor, cfg: FoodSegConfig) -> torch.Tensor:
 
 
 class FoodSegExport(nn.Module):
-    """FoodSegNet plus post-processing: the graph that goes into the ONNX file."""
+    """FoodSegNet plus post-processing: the graph that goes into the ONNX file.
 
-    def __init__(self, net: FoodSegNet) -> None:
+    full_size_masks : masks upsampled to the input's (H, W) inside the graph, as torchvision's
+        export gives them; otherwise on the mask features' own grid (stride 2 of the internal
+        resolution), which the caller resizes for the few detections it keeps. Upsampling all
+        `max_detections` masks to the input's size is most of the graph's time and memory.
+    """
+
+    def __init__(self, net: FoodSegNet, *, full_size_masks: bool = False) -> None:
         super().__init__()
         self.net = net.eval()
         self.cfg = net.cfg
+        self.full_size_masks = bool(full_size_masks)
         if self.cfg.agnostic:  # constants of the graph, built once (not traced as Python values)
             for name, t in zip(("named_ids", "detect_ids", "to_labels"), label_maps(self.cfg)):
                 self.register_buffer(name, t, persistent=False)
@@ -280,8 +287,15 @@ class FoodSegExport(nn.Module):
         if cfg.class_source == "mask" and not cfg.agnostic:
             cls = mask_pooled_class(heat, small)
         scores = matrix_nms(small > cfg.mask_threshold, cls, scores, cfg.nms_sigma)
-        masks = torch.sigmoid(F.interpolate(logits, size=(in_h, in_w), mode="bilinear", align_corners=False))
-        boxes = boxes_from_masks(masks[:, 0] > cfg.mask_threshold)
+        if self.full_size_masks:
+            masks = torch.sigmoid(F.interpolate(logits, size=(in_h, in_w), mode="bilinear", align_corners=False))
+            boxes = boxes_from_masks(masks[:, 0] > cfg.mask_threshold)
+        else:
+            masks = small.unsqueeze(1)
+            hw = torch._shape_as_tensor(image)[-2:].to(torch.float32)  # traced, so H and W stay dynamic
+            sy, sx = hw[0] / mh, hw[1] / mw
+            to_input = torch.stack([sx, sy, sx, sy])
+            boxes = boxes_from_masks(small > cfg.mask_threshold) * to_input
         if not cfg.agnostic:
             return boxes, cls + 1, scores, masks
         maps = (self.named_ids, self.detect_ids, self.to_labels)

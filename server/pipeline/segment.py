@@ -3,7 +3,9 @@
 Contract of the ONNX file:
     input  `image` (the first input, whatever its name): float32 (3, H, W), RGB in 0..1
     outputs boxes (N, 4) x0 y0 x1 y1 input pixels, labels (N) int64 class ids,
-            scores (N) float32, masks (N, 1, H, W) float32 probabilities
+            scores (N) float32, masks (N, 1, H, W) float32 probabilities, or (N, 1, h, w) on a
+            coarser grid covering the same image (the shipped model's, ONNX metadata
+            `mask_size` = features): the masks kept are resized to the image here
 Outputs are found by name (boxes, labels, scores, masks) and otherwise by position, in
 torchvision's order. An optional fifth output `class_scores` (N, L) float32, each row a
 detection's class probabilities over the L labels (the class-agnostic FoodSeg models write
@@ -14,7 +16,9 @@ The score threshold is a property of the model: unless the caller gives one, it 
 metadata key `score_threshold` (chosen on a validation split when the model was exported),
 else DEFAULT_SCORE_THRESHOLD.
 
-A model with a fixed input size gets the image resized to it and its masks resized back.
+A model with a fixed input size gets the image resized to it and its masks resized back; one
+whose graph resizes any image to an internal size (metadata `input_size`) gets a larger image
+area-averaged down to that size first.
 
 Post-processing (pure numpy/OpenCV):
     1. candidates: score >= min(score_threshold, alternative_threshold), mask area at
@@ -46,10 +50,13 @@ The session is created once; `segment` keeps no state, so threads may share one 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
+import os
 from collections.abc import Collection, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,6 +187,7 @@ class OnnxSegmenter:
         if len(shape) != 3:
             raise ModelError(f"segmenter input {self._input_name} has shape {shape}; the contract is (3, H, W)")
         self._fixed_hw = (shape[1], shape[2]) if all(isinstance(d, int) for d in shape[1:]) else None
+        self._internal_hw = _internal_size(meta.get("input_size"))
 
         names = [o.name for o in self._session.get_outputs()]
         if len(names) < 4:
@@ -268,7 +276,7 @@ class OnnxSegmenter:
         candidates = self._candidates(*raw, size=rgb.shape[:2])
         hint_labels = {hint.label for hint in hints if hint.label}
         groups = self._group(candidates)
-        chosen = [self._resolve(group, hint_labels, rgb) for group in groups]
+        chosen = self._refined(rgb, groups, [self._resolve(group, hint_labels) for group in groups])
         food = [(d, g) for d, g in zip(chosen, groups) if d.label not in self.reference_classes]
         kept, items = exclusive_masks_indexed([(d, g[0].prob) for d, g in food], self.min_area_px)
         scores = tuple(_group_scores(food[k][1]) for k in kept)
@@ -285,8 +293,13 @@ class OnnxSegmenter:
     def _run(self, rgb: np.ndarray) -> tuple[np.ndarray, ...]:
         h, w = rgb.shape[:2]
         image = rgb
-        if self._fixed_hw is not None and self._fixed_hw != (h, w):
-            image = cv2.resize(rgb, (self._fixed_hw[1], self._fixed_hw[0]), interpolation=cv2.INTER_AREA)
+        # A graph that resizes to an internal size itself does it bilinearly, which aliases a large
+        # image; area averaging here is how its training images were made smaller.
+        target = self._fixed_hw or (
+            self._internal_hw if self._internal_hw and h * w > np.prod(self._internal_hw) else None
+        )
+        if target is not None and target != (h, w):
+            image = cv2.resize(rgb, (target[1], target[0]), interpolation=cv2.INTER_AREA)
         tensor = np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32) / 255.0
         try:
             outputs = self._session.run(self._output_names, {self._input_name: tensor})
@@ -330,14 +343,18 @@ class OnnxSegmenter:
             if scores[i] < floor or name in BACKGROUND_NAMES:
                 continue
             prob = masks[i]
-            if prob.shape != (h, w):
+            resized = prob.shape != (h, w)
+            if resized:  # a model that gives masks on a coarser grid (the shipped one) or at its fixed size
                 prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
             mask = prob >= self.mask_threshold
             area = int(mask.sum())
             if area < max(self.min_area_px, 1):
                 continue
-            x0, y0, x1, y1 = (float(v) for v in boxes[i])
-            box = (min(max(x0, 0.0), w), min(max(y0, 0.0), h), min(max(x1, 0.0), w), min(max(y1, 0.0), h))
+            if resized:
+                box = mask_box(mask)
+            else:
+                x0, y0, x1, y1 = (float(v) for v in boxes[i])
+                box = (min(max(x0, 0.0), w), min(max(y0, 0.0), h), min(max(x1, 0.0), w), min(max(y1, 0.0), h))
             named = None
             if class_scores is not None:
                 named = {
@@ -363,7 +380,21 @@ class OnnxSegmenter:
                     groups.append([cand])
         return groups
 
-    def _resolve(self, group: list[_Candidate], hint_labels: set[str], rgb: np.ndarray) -> Detection:
+    def _refined(self, rgb: np.ndarray, groups: list[list[_Candidate]], chosen: list[Detection]) -> list[Detection]:
+        """Step 5: the food masks re-cut along the image's colours, side by side on the cores
+        (OpenCV's GrabCut releases the GIL)."""
+        todo = [k for k, d in enumerate(chosen) if d.label not in self.reference_classes]
+        if not self.refine_iterations or not todo:
+            return chosen
+        leads = [groups[k][0] for k in todo]
+        cuts = _pool().map(lambda lead: refine_edges(rgb, lead.prob, self.refine_iterations), leads)
+        out = list(chosen)
+        for k, lead, refined in zip(todo, leads, cuts):
+            if refined is not None and 0.5 * lead.area <= refined.sum() <= 1.5 * lead.area:
+                out[k] = dataclasses.replace(chosen[k], mask=refined, box=mask_box(refined))
+        return out
+
+    def _resolve(self, group: list[_Candidate], hint_labels: set[str]) -> Detection:
         lead = group[0]
         best = lead
         if hint_labels and lead.label not in hint_labels:
@@ -387,12 +418,21 @@ class OnnxSegmenter:
                 if likely:
                     best = dataclasses.replace(lead, label=max(likely)[1])
                     log.debug("hint changed %s to %s (p %.2f)", lead.label, best.label, max(likely)[0])
-        mask, box = lead.mask, lead.box
-        if self.refine_iterations and best.label not in self.reference_classes:
-            refined = refine_edges(rgb, lead.prob, self.refine_iterations)
-            if refined is not None and 0.5 * lead.area <= refined.sum() <= 1.5 * lead.area:
-                mask, box = refined, mask_box(refined)
-        return Detection(label=best.label, score=best.score, box=box, mask=mask)
+        return Detection(label=best.label, score=best.score, box=lead.box, mask=lead.mask)
+
+
+@functools.cache
+def _pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="grabcut")
+
+
+def _internal_size(text: str | None) -> tuple[int, int] | None:
+    """The metadata's `input_size` "[H, W]" (the size the graph resizes any image to), or None."""
+    try:
+        h, w = (int(v) for v in json.loads(text))
+    except (TypeError, ValueError):
+        return None
+    return (h, w) if h > 0 and w > 0 else None
 
 
 def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: int = 12) -> np.ndarray | None:

@@ -96,10 +96,13 @@ def test_boxes_from_masks_exact():
     assert boxes[1].tolist() == [0.0, 0.0, 0.0, 0.0]  # empty mask
 
 
-def test_export_matches_torch_at_another_size(tmp_path):
+@pytest.mark.parametrize("full_size_masks", [False, True])
+def test_export_matches_torch_at_another_size(tmp_path, full_size_masks):
     torch.manual_seed(3)
     net = FoodSegNet(SMALL).eval()
-    path = export_onnx(net, tmp_path / "m.onnx", model_version="v-test", check_size=(60, 80))
+    path = export_onnx(
+        net, tmp_path / "m.onnx", model_version="v-test", check_size=(60, 80), full_size_masks=full_size_masks
+    )
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     meta = sess.get_modelmeta().custom_metadata_map
     assert json.loads(meta["labels"]) == list(LABELS)
@@ -108,9 +111,12 @@ def test_export_matches_torch_at_another_size(tmp_path):
     assert json.loads((tmp_path / "labels.json").read_text()) == list(LABELS)
     image = torch.rand(3, 77, 101, generator=torch.Generator().manual_seed(4))
     with torch.no_grad():
-        ref = [t.numpy() for t in FoodSegExport(net)(image)]
+        ref = [t.numpy() for t in FoodSegExport(net, full_size_masks=full_size_masks)(image)]
     got = sess.run(["boxes", "labels", "scores", "masks"], {"image": image.numpy()})
-    assert got[3].shape == (8, 1, 77, 101)
+    # Masks at the input's size, or on the mask features' grid (stride 2 of the internal 96x128).
+    assert got[3].shape == ((8, 1, 77, 101) if full_size_masks else (8, 1, 48, 64))
+    assert meta["mask_size"] == ("input" if full_size_masks else "features")
+    np.testing.assert_allclose(got[0], ref[0], atol=1e-3)  # boxes in input pixels either way
     assert np.array_equal(ref[1], got[1])
     # float32 graph vs float32 torch: differences are rounding, far below 1e-4.
     np.testing.assert_allclose(got[2], ref[2], atol=1e-4)

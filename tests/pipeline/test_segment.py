@@ -29,13 +29,16 @@ from server.pipeline.segment import OnnxSegmenter
 H, W = 120, 160
 
 
-@pytest.fixture(scope="module")
-def random_model(tmp_path_factory):
+@pytest.fixture(scope="module", params=["features", "input"])
+def random_model(request, tmp_path_factory):
+    """A random FoodSeg export with its masks on the mask features' grid (the default) or
+    upsampled to the input inside the graph (torchvision's contract): the server reads both."""
     torch.manual_seed(0)
     torch.set_num_threads(1)
     cfg = FoodSegConfig(input_h=96, input_w=128, max_detections=10)
     path = tmp_path_factory.mktemp("random") / "foodseg.onnx"
-    export_onnx(FoodSegNet(cfg).eval(), path, model_version="random-test", check_size=(H, W))
+    full = request.param == "input"
+    export_onnx(FoodSegNet(cfg).eval(), path, model_version="random-test", check_size=(H, W), full_size_masks=full)
     return path
 
 
@@ -100,12 +103,15 @@ def test_random_model_contract_and_metadata(random_model):
     assert seg.labels == LABELS
     assert seg.model_version == "random-test"
     assert json.loads(seg.metadata["input_size"]) == [96, 128]
-    # The raw outputs follow torchvision's export at any input size.
+    # The raw outputs follow torchvision's export at any input size; masks at the input's size
+    # or on the mask features' grid (stride 2 of the internal 96x128).
+    full = seg.metadata["mask_size"] == "input"
     for h, w in ((H, W), (90, 160)):
         image = np.random.default_rng(1).random((3, h, w), dtype=np.float32)
         boxes, labels, scores, masks = seg._session.run(None, {"image": image})
         assert boxes.shape == (10, 4) and labels.shape == (10,) and scores.shape == (10,)
-        assert masks.shape == (10, 1, h, w)
+        assert masks.shape == ((10, 1, h, w) if full else (10, 1, 48, 64))
+        assert 0 <= boxes[:, [0, 2]].min() and boxes[:, [0, 2]].max() <= w and boxes[:, [1, 3]].max() <= h
         assert labels.dtype == np.int64 and labels.min() >= 1 and labels.max() < len(LABELS)
         assert 0.0 <= masks.min() and masks.max() <= 1.0
     result = seg.segment(rgb_image())
