@@ -41,6 +41,7 @@ from core.metadata import CaptureMetadata
 from server.blobs import BlobStore
 from server.corrections import on_new_result
 from server.db.models import Bowl, Capture, Result, ResultArtefact, ResultItem
+from server.overlays import levels_json
 from server.pipeline.bowl_template import BowlTemplate
 from server.pipeline.decode import Limits, decode_capture, encode_depth_png16_mm
 from server.pipeline.inputs import CaptureInputs, Reference
@@ -104,7 +105,7 @@ def _png(image: np.ndarray) -> bytes:
 
 
 def encode_artefacts(output: PipelineOutput) -> dict[str, bytes]:
-    """The result's artefacts as stored: kind -> PNG bytes."""
+    """The result's artefacts as stored: kind -> bytes (PNG; the bowl levels JSON)."""
     a = output.artefacts
     out = {}
     if a.depth_used_m is not None:
@@ -113,8 +114,8 @@ def encode_artefacts(output: PipelineOutput) -> dict[str, bytes]:
         out["item_labels"] = _png(a.item_labels)
     if a.reference_labels is not None:
         out["reference_labels"] = _png(a.reference_labels)
-    if a.overlay_rgb is not None:
-        out["overlay"] = _png(cv2.cvtColor(a.overlay_rgb, cv2.COLOR_RGB2BGR))
+    if a.overlay_levels:
+        out["overlay_levels"] = levels_json(a.overlay_levels)
     return out
 
 
@@ -367,8 +368,9 @@ class Processor:
                 body=body,
             )
             for kind, (sha, size) in stored.items():
+                content_type = "application/json" if kind == "overlay_levels" else "image/png"
                 result.artefacts.append(
-                    ResultArtefact(kind=kind, sha256=sha, size_bytes=size, content_type="image/png")
+                    ResultArtefact(kind=kind, sha256=sha, size_bytes=size, content_type=content_type)
                 )
             session.add(result)
             session.flush()

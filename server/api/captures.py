@@ -27,8 +27,8 @@ from server.api.upload import OPENAPI_BODY, UploadDep
 from server.auth import Principal, can_read_capture
 from server.db.models import Capture, Result
 from server.ingest import submit_capture
-from server.pipeline.decode import decode_depth, decode_rgb, encode_depth_png16_mm
-from server.pipeline.overlay import encode_png_rgb
+from server.overlays import overlay_png
+from server.pipeline.decode import decode_depth, encode_depth_png16_mm
 from server.schemas import CaptureOut, ResultVersionOut
 from server.views import capture_out, version_out
 
@@ -174,13 +174,8 @@ def get_overlay_png(
     """The rgb image with the result's item masks, labels and volumes drawn on it (the rgb image
     alone while the capture is not measured)."""
     capture = _readable_capture(session, principal, id)
-    data = processor.artefact(_result(session, capture, result_version), "overlay")
-    if data is not None:
-        return _png(data)
-    rgb_blob = next(b for b in capture.blobs if b.kind == "rgb")
-    meta = capture.metadata_json["rgb"]
-    rgb = decode_rgb(blobs.get(rgb_blob.sha256), expect=(meta["width"], meta["height"]))
-    return _png(encode_png_rgb(rgb))
+    result = _result(session, capture, result_version)
+    return _png(overlay_png(session, blobs, capture, result, processor.limits.working_pixels))
 
 
 @router.get("/{id}/masks.png", response_class=Response, responses={**PNG_RESPONSE, **errors(401, 403, 404, 422)})

@@ -127,13 +127,15 @@ class Artefacts:
     item_labels : (H, W) uint16 at rgb resolution, 0 = none, k = the item with mask_index k
     reference_labels : (H, W) uint16 at rgb resolution, 0 = none, k = the k-th plate or bowl found
     depth_used_m : (h, w) float32 metres, the depth the volumes were computed from (0 = none)
-    overlay_rgb : (H, W, 3) uint8, the rgb image with outlines, labels and volumes
+    overlay_levels : a bowl's volume levels as the overlay draws them: (volume_ml, (n, 2) rgb
+        pixels at the working resolution) each. The overlay itself (overlay.draw_overlay) is
+        drawn from these artefacts when it is first asked for, not by every run.
     """
 
     item_labels: np.ndarray | None = None
     reference_labels: np.ndarray | None = None
     depth_used_m: np.ndarray | None = None
-    overlay_rgb: np.ndarray | None = None
+    overlay_levels: tuple[tuple[float, np.ndarray], ...] = ()
 
 
 @dataclass(frozen=True)

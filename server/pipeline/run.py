@@ -14,7 +14,7 @@
       uncertainty  uncertainty.item_volume   millilitres with their sd
     layout      layout.item_positions_mm   where each item lies on the support plane
     nutrition   nutrition.item_result      food, mass, energy and macronutrients
-    artefacts   overlay, label images, the depth used
+    artefacts   label images, the depth used, a bowl's volume levels (the overlay is drawn from them)
 
 Pure: arrays and dataclasses in, a `PipelineOutput` out, no database and no file I/O (the
 nutrient lookups go through the FoodResolver passed in). The server calls it in process, a
@@ -52,7 +52,6 @@ from server.pipeline.integral import IntegralParams, integrate
 from server.pipeline.items import FoundItems, Item, Segmenter, find_items
 from server.pipeline.layout import at_position, item_positions_mm
 from server.pipeline.nutrition import FoodResolver, item_result
-from server.pipeline.overlay import draw_overlay
 from server.pipeline.plate_rim import DepthScale, ScaleParams, plate_scale, with_known_scale
 from server.pipeline.result import Artefacts, PipelineOutput, Quality
 from server.pipeline.shapes import shape_prior
@@ -216,7 +215,7 @@ def run_pipeline(
             item_labels=labels,
             reference_labels=found.reference_image((rgb_i.height, rgb_i.width)),
             depth_used_m=depth_used,
-            overlay_rgb=draw_overlay(inputs.rgb, labels, [r.to_dict() for r in results], levels=levels),
+            overlay_levels=levels,
         )
     output = PipelineOutput(
         items=results,

@@ -255,6 +255,57 @@ def test_overlay_draws_the_item(api, ids, device):
     assert np.array_equal(overlay[-10:, -10:], cap.rgb[-10:, -10:])
 
 
+def _overlay_artefacts(api, cid: str) -> list[str]:
+    with api.app.state.session_factory() as s:
+        return list(
+            s.scalars(
+                select(ResultArtefact.kind)
+                .join(Capture, Capture.current_result_id == ResultArtefact.result_id)
+                .where(Capture.id == cid, ResultArtefact.kind.in_(("overlay", "overlay_levels")))
+            )
+        )
+
+
+def test_overlay_is_drawn_when_first_asked_for_then_kept(api, ids, device):
+    cap = capture_for(ids, seed=18)
+    cid = post(api, cap, device).json()["id"]
+    assert _overlay_artefacts(api, cid) == []  # the run stores what it is drawn from, not the picture
+    first = api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device)
+    assert first.status_code == 200
+    assert _overlay_artefacts(api, cid) == ["overlay"]
+    again = api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device)
+    assert again.content == first.content
+
+
+def test_overlay_draws_a_bowls_stored_volume_levels(api, ids, device):
+    from server.overlays import levels_json
+
+    cap = capture_for(ids, seed=19)
+    cid = post(api, cap, device).json()["id"]
+    h, w = cap.rgb.shape[:2]
+    row = h - 12  # a level line across the bottom of the photo, clear of the item
+    line = np.array([[x, row] for x in range(20, w - 60, 4)], dtype=np.float64)
+    data = levels_json(((150.0, line),))
+    with api.app.state.session_factory() as s:
+        result_id = s.get(Capture, cid).current_result_id
+        sha = api.app.state.blobs.put(data)
+        s.add(
+            ResultArtefact(
+                result_id=result_id,
+                kind="overlay_levels",
+                sha256=sha,
+                size_bytes=len(data),
+                content_type="application/json",
+            )
+        )
+        s.commit()
+    r = api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device)
+    overlay = cv2.cvtColor(cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    drawn = overlay[row, 30 : w - 80].astype(int)
+    assert (drawn.min(axis=1) > 200).mean() > 0.9  # the level is a white line
+    assert not np.array_equal(overlay[row, 30 : w - 80], cap.rgb[row, 30 : w - 80])
+
+
 def test_depth_png_is_the_depth_used(api, ids, device):
     cid = post(api, capture_for(ids, seed=15), device).json()["id"]
     r = api.client.get(f"/v1/captures/{cid}/depth.png", headers=device)
@@ -292,6 +343,8 @@ def test_stored_jpeg_has_no_exif_or_gps(api, ids, device):
 def test_corrupt_blob_is_detected_on_read(api, ids, device):
     cap = capture_for(ids, seed=17)
     cid = post(api, cap, device).json()["id"]
+    first = api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device)  # drawn, then kept
+    assert first.status_code == 200
     with api.app.state.session_factory() as s:
         rgb = s.scalar(select(CaptureBlob.sha256).where(CaptureBlob.capture_pk == cid, CaptureBlob.kind == "rgb"))
         overlay = s.scalar(
