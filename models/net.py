@@ -172,6 +172,13 @@ class FoodSegNet(nn.Module):
         Returns heatmap logits (B, C, h4, w4), controller (B, P, h4, w4), mask features
         (B, M, h2, w2) and, with the agnostic head, class_logits (B, F, h4, w4).
         """
+        out = self.trunk(x)
+        out["controller"] = self.controller(out.pop("head"))
+        return out
+
+    def trunk(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """forward's outputs but the controller's: in its place the head features (B, f, h4, w4)
+        the controller reads, so the export can evaluate it at the peaks alone."""
         feats = []
         for stage in self.stages:
             x = stage(x)
@@ -184,14 +191,23 @@ class FoodSegNet(nn.Module):
         m = self.mask_lateral(feats[0]) + F.interpolate(
             p4, size=feats[0].shape[-2:], mode="bilinear", align_corners=False
         )
-        out = {
-            "heatmap": self.heatmap(h),
-            "controller": self.controller(h),
-            "mask_feats": self.mask_branch(m),
-        }
+        out = {"heatmap": self.heatmap(h), "head": h, "mask_feats": self.mask_branch(m)}
         if self.cfg.agnostic:
             out["class_logits"] = self.classifier(h)
         return out
+
+    def controller_at(self, h: torch.Tensor, py: torch.Tensor, px: torch.Tensor) -> torch.Tensor:
+        """The controller's 3x3 conv at K cells only: (K, P) for head features h (f, h4, w4).
+
+        The same numbers as self.controller(h)[:, py, px].T (zero padding included) for a
+        fraction of the work: the conv's output is read at the peaks alone.
+        """
+        f, h4, w4 = h.shape
+        padded = F.pad(h, (1, 1, 1, 1))
+        taps = [padded[:, py + dy, px + dx] for dy in range(3) for dx in range(3)]  # 9 x (f, K)
+        patches = torch.stack(taps, dim=1).reshape(f * 9, -1)  # (f * 9, K), the conv weight's order
+        weight = self.controller.weight.reshape(self.controller.out_channels, f * 9)
+        return (weight @ patches).transpose(0, 1) + self.controller.bias
 
 
 def relative_coords(centers_xy: torch.Tensor, h: int, w: int, stride_ratio: float, device=None) -> torch.Tensor:
@@ -222,10 +238,13 @@ def dynamic_mask_logits(
     """
     m, hd = cfg.mask_channels, cfg.mask_hidden
     k = params.shape[0]
-    x = torch.cat([mask_feats.unsqueeze(0).expand(k, -1, -1), rel], dim=1)  # (K, M+2, S)
     sizes = [(m + 2) * hd, hd, hd * hd, hd, hd, 1]
     w1, b1, w2, b2, w3, b3 = torch.split(params, sizes, dim=1)
-    x = F.relu(torch.bmm(w1.reshape(k, hd, m + 2), x) + b1.reshape(k, hd, 1))
+    w1 = w1.reshape(k, hd, m + 2)
+    # The first layer reads [features; coordinates]: its feature part is one product with the
+    # shared features, without copying them once per instance.
+    x = torch.matmul(w1[:, :, :m], mask_feats) + torch.bmm(w1[:, :, m:], rel)
+    x = F.relu(x + b1.reshape(k, hd, 1))
     x = F.relu(torch.bmm(w2.reshape(k, hd, hd), x) + b2.reshape(k, hd, 1))
     x = torch.bmm(w3.reshape(k, 1, hd), x) + b3.reshape(k, 1, 1)
     return x.reshape(k, -1)
@@ -268,7 +287,7 @@ class FoodSegExport(nn.Module):
     def forward(self, image: torch.Tensor):
         cfg = self.cfg
         in_h, in_w = image.shape[-2], image.shape[-1]
-        out = self.net(preprocess(image, cfg))
+        out = self.net.trunk(preprocess(image, cfg))
         heat = torch.sigmoid(out["heatmap"][0])  # (C, h4, w4)
         c, h4, w4 = heat.shape
         peaks = heat * (F.max_pool2d(heat.unsqueeze(0), 3, 1, 1)[0] == heat).to(heat.dtype)
@@ -277,7 +296,7 @@ class FoodSegExport(nn.Module):
         loc = idx - cls * (h4 * w4)
         py = torch.div(loc, w4, rounding_mode="floor")
         px = loc - py * w4
-        params = out["controller"][0].reshape(cfg.num_dynamic_params, -1).transpose(0, 1)[loc]  # (K, P)
+        params = self.net.controller_at(out["head"][0], py, px)  # (K, P)
         mf = out["mask_feats"][0]
         mh, mw = mf.shape[-2], mf.shape[-1]
         centers = torch.stack([px, py], dim=1).to(torch.float32)

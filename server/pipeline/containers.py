@@ -145,8 +145,8 @@ def _outermost(ellipses: list[Ellipse], shape: tuple[int, int]) -> list[Ellipse]
     kept: list[tuple[Ellipse, np.ndarray]] = []
     for e in order:
         m = e.mask(shape)
-        area = max(int(m.sum()), 1)
-        if any((m & k).sum() / area > 0.8 for _, k in kept):
+        area = max(int(np.count_nonzero(m)), 1)
+        if any(np.count_nonzero(m & k) / area > 0.8 for _, k in kept):
             continue
         kept.append((e, m))
     return [e for e, _ in kept]
@@ -156,7 +156,7 @@ def regularise_outline(mask: np.ndarray, min_ellipse_iou: float = 0.9) -> np.nda
     """A plate or bowl mask (H, W) bool as a clean outline: its fitted ellipse if that matches
     the mask's convex hull to IoU >= min_ellipse_iou, else the convex hull. Empty in, empty out."""
     mask = np.asarray(mask, dtype=bool)
-    if mask.sum() < 5:
+    if np.count_nonzero(mask) < 5:
         return mask.copy()
     opened = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(opened if opened.any() else mask.astype(np.uint8))
@@ -168,8 +168,8 @@ def regularise_outline(mask: np.ndarray, min_ellipse_iou: float = 0.9) -> np.nda
     if len(hull_pts) >= 5:
         (cx, cy), (d1, d2), angle = cv2.fitEllipse(hull_pts)
         ell = Ellipse((cx, cy), (d1, d2), angle, 1.0).mask(mask.shape)
-        inter = (ell & hull).sum()
-        if inter / max((ell | hull).sum(), 1) >= min_ellipse_iou:
+        inter = np.count_nonzero(ell & hull)
+        if inter / max(np.count_nonzero(ell | hull), 1) >= min_ellipse_iou:
             return ell | mask
     return hull | mask
 
@@ -189,18 +189,18 @@ def fill_missing_references(
     foods = [np.asarray(m, bool) for m in food_masks]
     for e in ellipses:
         m = e.mask(shape)
-        area = int(m.sum())
+        area = int(np.count_nonzero(m))
         if area == 0:
             continue
-        overlaps = [(m & r.mask).sum() / max((m | r.mask).sum(), 1) for r in out]
+        overlaps = [np.count_nonzero(m & r.mask) / max(np.count_nonzero(m | r.mask), 1) for r in out]
         if overlaps and max(overlaps) >= 0.3:
             continue
-        held = [f for f in foods if f.any() and (f & m).sum() >= 0.7 * f.sum()]
-        if not held or area < min_room * (np.logical_or.reduce(held) & m).sum():
+        held = [f for f in foods if f.any() and np.count_nonzero(f & m) >= 0.7 * np.count_nonzero(f)]
+        if not held or area < min_room * np.count_nonzero(np.logical_or.reduce(held) & m):
             continue
         k = max(3, int(0.08 * e.axes_px[1] / 2))  # the rim band: 8 % of the minor radius
         band = m & ~cv2.erode(m.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)).astype(bool)
-        if foods and (band & np.logical_or.reduce(foods)).sum() > 0.5 * band.sum():
+        if foods and np.count_nonzero(band & np.logical_or.reduce(foods)) > 0.5 * np.count_nonzero(band):
             continue
         ys, xs = np.nonzero(m)
         box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))

@@ -347,7 +347,7 @@ class OnnxSegmenter:
             if resized:  # a model that gives masks on a coarser grid (the shipped one) or at its fixed size
                 prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
             mask = prob >= self.mask_threshold
-            area = int(mask.sum())
+            area = int(np.count_nonzero(mask))
             if area < max(self.min_area_px, 1):
                 continue
             if resized:
@@ -371,7 +371,7 @@ class OnnxSegmenter:
         for cand in candidates:
             for group in groups:
                 lead = group[0]
-                inter = int(np.logical_and(lead.mask, cand.mask).sum())
+                inter = int(np.count_nonzero(lead.mask & cand.mask))
                 if inter / (lead.area + cand.area - inter) >= self.duplicate_iou:
                     group.append(cand)
                     break
@@ -390,7 +390,7 @@ class OnnxSegmenter:
         cuts = _pool().map(lambda lead: refine_edges(rgb, lead.prob, self.refine_iterations), leads)
         out = list(chosen)
         for k, lead, refined in zip(todo, leads, cuts):
-            if refined is not None and 0.5 * lead.area <= refined.sum() <= 1.5 * lead.area:
+            if refined is not None and 0.5 * lead.area <= np.count_nonzero(refined) <= 1.5 * lead.area:
                 out[k] = dataclasses.replace(chosen[k], mask=refined, box=mask_box(refined))
         return out
 
@@ -421,6 +421,10 @@ class OnnxSegmenter:
         return Detection(label=best.label, score=best.score, box=lead.box, mask=lead.mask)
 
 
+# GrabCut crops beyond this many pixels are cut at a smaller scale (refine_edges).
+REFINE_MAX_PIXELS = 16_000
+
+
 @functools.cache
 def _pool() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="grabcut")
@@ -435,11 +439,16 @@ def _internal_size(text: str | None) -> tuple[int, int] | None:
     return (h, w) if h > 0 and w > 0 else None
 
 
-def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: int = 12) -> np.ndarray | None:
+def refine_edges(
+    rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: int = 12, max_pixels: int | None = REFINE_MAX_PIXELS
+) -> np.ndarray | None:
     """Re-cut one object's mask along the image's colours with GrabCut, on a crop around it.
 
     rgb : (H, W, 3) uint8 RGB; prob : (H, W) float32 mask probabilities of the object
     margin_px : crop margin beyond the pixels of probability >= 0.1 (background colour samples)
+    max_pixels : a larger crop is cut at a scale where it has this many pixels (None: never).
+        GrabCut's time grows with the crop's pixels; an edge placed to a fixed fraction of the
+        object's size is placed to the same share of its area, so a large object loses no IoU.
     Returns the (H, W) bool mask, or None when the probabilities give no sure object or no sure
     background to learn the two colour models from.
     """
@@ -450,16 +459,30 @@ def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: 
     y0, y1 = max(0, ys.min() - margin_px), min(h, ys.max() + margin_px + 1)
     x0, x1 = max(0, xs.min() - margin_px), min(w, xs.max() + margin_px + 1)
     p = prob[y0:y1, x0:x1]
-    seeds = np.full(p.shape, cv2.GC_BGD, np.uint8)
-    seeds[p >= 0.1] = cv2.GC_PR_BGD
-    seeds[p >= 0.5] = cv2.GC_PR_FGD
-    seeds[p >= 0.95] = cv2.GC_FGD
+    crop = np.ascontiguousarray(rgb[y0:y1, x0:x1, ::-1])  # GrabCut's colour models do not care, but it expects BGR
+    ch, cw = p.shape
+    scale = 1.0 if max_pixels is None else min(1.0, float(np.sqrt(max_pixels / (ch * cw))))
+    if scale < 1.0:
+        size = (max(8, round(cw * scale)), max(8, round(ch * scale)))
+        crop, p_cut = (
+            cv2.resize(crop, size, interpolation=cv2.INTER_AREA),
+            cv2.resize(p, size, interpolation=cv2.INTER_AREA),
+        )
+    else:
+        p_cut = p
+    seeds = np.full(p_cut.shape, cv2.GC_BGD, np.uint8)
+    seeds[p_cut >= 0.1] = cv2.GC_PR_BGD
+    seeds[p_cut >= 0.5] = cv2.GC_PR_FGD
+    seeds[p_cut >= 0.95] = cv2.GC_FGD
     if not (seeds == cv2.GC_FGD).any() or not (seeds == cv2.GC_BGD).any():
         return None
-    crop = np.ascontiguousarray(rgb[y0:y1, x0:x1, ::-1])  # GrabCut's colour models do not care, but it expects BGR
     cv2.grabCut(crop, seeds, None, np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
+    cut = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
+    if scale < 1.0:  # back to the image's pixels, the edge interpolated between the cut's cells
+        cut = cv2.resize(cut.astype(np.float32), (cw, ch), interpolation=cv2.INTER_LINEAR) >= 0.5
+        cut = (cut | (p >= 0.95)) & (p >= 0.1)
     out = np.zeros((h, w), bool)
-    out[y0:y1, x0:x1] = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
+    out[y0:y1, x0:x1] = cut
     return out
 
 
@@ -485,9 +508,10 @@ def exclusive_masks_indexed(
     kept, out = [], []
     for k, (d, _) in enumerate(detections):
         m = d.mask & ~(shared & (owner != k))
-        if m.sum() >= max(min_area_px, 1):
+        area = np.count_nonzero(m)
+        if area >= max(min_area_px, 1):
             kept.append(k)
-            out.append(dataclasses.replace(d, mask=m, box=mask_box(m)) if m.sum() != d.mask.sum() else d)
+            out.append(dataclasses.replace(d, mask=m, box=mask_box(m)) if area != np.count_nonzero(d.mask) else d)
     return kept, out
 
 

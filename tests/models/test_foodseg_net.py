@@ -220,3 +220,17 @@ def test_losses_are_finite_and_training_lowers_them(tmp_path):
     assert np.isfinite(before) and np.isfinite(after)
     # 40 steps on 16 easy images must cut the loss substantially (it starts near 10).
     assert after < 0.6 * before
+
+
+def test_controller_at_the_peaks_equals_the_dense_conv():
+    """The export evaluates the controller's 3x3 conv at the peaks alone; border cells use the
+    conv's zero padding."""
+    torch.manual_seed(5)
+    net = FoodSegNet(SMALL).eval()
+    with torch.no_grad():
+        h = torch.randn(SMALL.fpn_channels, 24, 32)
+        dense = net.controller(h.unsqueeze(0))[0]
+        py = torch.tensor([0, 5, 23, 12, 23])
+        px = torch.tensor([0, 7, 31, 0, 4])
+        got = net.controller_at(h, py, px)
+    np.testing.assert_allclose(got.numpy(), dense[:, py, px].T.numpy(), atol=1e-5)
