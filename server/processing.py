@@ -54,8 +54,9 @@ log = logging.getLogger(__name__)
 # (killed, frozen) for a whole lease.
 DEFAULT_LEASE_S = 60.0
 PipelineFn = Callable[[CaptureInputs], PipelineOutput]
-# Label images compress well and are read rarely: a fast PNG level keeps the store cheap.
-_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+# Label images are long runs of one value, which deflate packs alone: PNG's per-row filter
+# search costs several times the compression and gains nothing on them.
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
 def resolve_reference(session: Session, meta: CaptureMetadata, study_id: str | None = None) -> Reference:

@@ -50,13 +50,10 @@ The session is created once; `segment` keeps no state, so threads may share one 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import logging
-import os
 from collections.abc import Collection, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,6 +66,7 @@ from server.pipeline.containers import fill_missing_references, find_ellipses, r
 from server.pipeline.detections import Detection, ScoredSegmentation, Segmentation
 from server.pipeline.inputs import ItemHint
 from server.pipeline.masks import mask_box
+from server.pipeline.parallel import pool
 
 log = logging.getLogger(__name__)
 
@@ -387,7 +385,7 @@ class OnnxSegmenter:
         if not self.refine_iterations or not todo:
             return chosen
         leads = [groups[k][0] for k in todo]
-        cuts = _pool().map(lambda lead: refine_edges(rgb, lead.prob, self.refine_iterations), leads)
+        cuts = pool().map(lambda lead: refine_edges(rgb, lead.prob, self.refine_iterations), leads)
         out = list(chosen)
         for k, lead, refined in zip(todo, leads, cuts):
             if refined is not None and 0.5 * lead.area <= np.count_nonzero(refined) <= 1.5 * lead.area:
@@ -423,11 +421,6 @@ class OnnxSegmenter:
 
 # GrabCut crops beyond this many pixels are cut at a smaller scale (refine_edges).
 REFINE_MAX_PIXELS = 16_000
-
-
-@functools.cache
-def _pool() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="grabcut")
 
 
 def _internal_size(text: str | None) -> tuple[int, int] | None:
