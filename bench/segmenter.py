@@ -347,7 +347,9 @@ def main(argv: list[str] | None = None) -> int:
     ratio50 = np.percentile(rows["stock"][0], 50) / np.percentile(rows["shipped"][0], 50)
     ratio99 = np.percentile(rows["stock"][0], 99) / np.percentile(rows["shipped"][0], 99)
     full50 = np.percentile(rows["stock"][1], 50) / np.percentile(rows["shipped"][1], 50)
-    print(f"\nstock / shipped, session.run: {ratio50:.1f}x at p50, {ratio99:.1f}x at p99; segment(): {full50:.1f}x at p50")
+    print(
+        f"\nstock / shipped, session.run: {ratio50:.1f}x at p50, {ratio99:.1f}x at p99; segment(): {full50:.1f}x at p50"
+    )
     print("(issue 17's target: >= 50x; a whole capture through HTTP is timed by bench.ingest)")
     return 0
 
