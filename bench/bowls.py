@@ -12,8 +12,10 @@ Fill: liquids (soup, tea) at levels drawn evenly over 20-90 % of each bowl's dep
 at 0-25 degrees of tilt with ARCore-like 160x90 depth (typical profile) and the true food mask:
 the fill volume's error from depth, from clicked rim and level points (1.5 px noise), and from the
 food area ratio; heaped solids (rice, oatmeal) from depth and from clicks (which cannot see the
-heap). Errors are relative to the true fill volume; fullness errors are in percentage points of
-the capacity (the paper's Table 2 measure).
+heap). Then the same liquids in hand-held bowls: the bowl's axis 0-20 degrees from gravity (less
+for a bowl that would spill), the liquid level, the table 20-40 cm below. Errors are relative to
+the true fill volume; fullness errors are in percentage points of the capacity (the paper's
+Table 2 measure).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 
 from bench.machine import describe
 from bench.results_doc import records
-from client_sim.bowls import TABLE1, bowl_capture, ruler_photo, table1_bowl
+from client_sim.bowls import TABLE1, bowl_capture, max_hand_tilt_deg, ruler_photo, table1_bowl
 from core.camera import Intrinsics
 from core.errors import FoodvolError
 from server.pipeline.bowl_depth import measure_empty_bowl
@@ -221,6 +223,48 @@ def fill(rng: np.random.Generator, per_bowl: int) -> None:
     for key, (rel, pts, z) in res.items():
         _summary(f"liquids, {key}", rel, pts, z)
 
+
+def fill_held(rng: np.random.Generator, per_bowl: int) -> None:
+    print(
+        f"\n== fill, hand-held: {per_bowl} liquid capture(s) per bowl, axis 0-20 deg from gravity (at most 0.9 x "
+        "the tilt that spills), level 20-90 % of depth on the axis, camera tilt 0-25 deg"
+    )
+    res = {k: ([], [], []) for k in ("depth", "clicked points", "clicked + image edges", "area_ratio")}
+    held, n = 0, 0
+    t0 = time.perf_counter()
+    for i in range(1, len(TABLE1) + 1):
+        b = table1_bowl(i)
+        T = BowlTemplate(b.profile[:, 0] * 1e3, b.profile[:, 1] * 1e3)
+        shares = 0.2 + 0.7 * (np.arange(per_bowl) + rng.uniform(0, 1, per_bowl)) / per_bowl
+        for share in shares:
+            food = str(rng.choice(["soup", "tea"]))
+            hand = float(rng.uniform(0, min(20.0, 0.9 * max_hand_tilt_deg(b))))
+            bc = bowl_capture(rng, b, food, float(share), float(rng.uniform(0, 25)), hand_tilt_deg=hand)
+            truth = bc.truth["fill_volume_ml"]
+            for key, fn, depth in (
+                ("depth", fill_from_depth, True),
+                ("clicked points", lambda x: fill_from_clicks(x, refine=False), False),
+                ("clicked + image edges", fill_from_clicks, False),
+                ("area_ratio", fill_from_area_ratio, False),
+            ):
+                rel, pts, z = res[key]
+                try:
+                    r = fn(_inputs(bc, T, "liquid", depth))
+                    rel.append(_pct(r.fill_volume_ml, truth))
+                    pts.append(100.0 * (r.fill_volume_ml - truth) / T.capacity_ml)
+                    z.append(abs(r.fill_volume_ml - truth) / max(r.fill_volume_ml_sd, 1e-9))
+                    if key == "clicked points":
+                        held += r.diagnostics.get("model") == "held"
+                        n += 1
+                except FoodvolError:
+                    rel.append(np.inf)
+                    pts.append(np.inf)
+    print(f"({time.perf_counter() - t0:.0f} s; clicked points took the held model on {held} of {n})")
+    for key, (rel, pts, z) in res.items():
+        _summary(f"held liquids, {key}", rel, pts, z)
+
+
+def fill_solids(rng: np.random.Generator) -> None:
     print("\n== fill: heaped solids (rice, oatmeal), one per bowl, level where they meet the wall 20-60 % of depth")
     sol = {k: ([], [], []) for k in ("depth", "clicked + edges (no heap)")}
     for i in range(1, len(TABLE1) + 1):
@@ -253,7 +297,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--fills", type=int, default=3, help="liquid captures per bowl")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
-        "--part", choices=("all", "landmarks", "images", "depth", "fill"), default="all", help="run one part only"
+        "--part",
+        choices=("all", "landmarks", "images", "depth", "fill", "held"),
+        default="all",
+        help="run one part only",
     )
     args = ap.parse_args(argv)
     print(describe())
@@ -269,7 +316,11 @@ def main(argv: list[str] | None = None) -> None:
     if part in ("all", "depth"):
         registration_from_depth(np.random.default_rng([args.seed, 2]))
     if part in ("all", "fill"):
-        fill(np.random.default_rng([args.seed, 3]), args.fills)
+        rng = np.random.default_rng([args.seed, 3])
+        fill(rng, args.fills)
+        fill_solids(rng)  # the same stream as the liquids': the solids drawn after them
+    if part in ("all", "fill", "held"):
+        fill_held(np.random.default_rng([args.seed, 4]), args.fills)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 

@@ -22,6 +22,7 @@ at the origin, the tape along world x. Camera poses are ``render.Pose``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy.optimize import brentq
@@ -318,11 +319,15 @@ def _visible(scene, C: np.ndarray, pts: np.ndarray, tol_m: float = 5e-4) -> np.n
     return t >= dist - tol_m
 
 
-def _clicks(rng, scene, pose: Pose, K: Intrinsics, ring_r: float, ring_z: float, n: int, noise_px: float) -> np.ndarray:
-    """n visible points of the circle (radius ring_r at height ring_z) spread around it, projected
-    and perturbed by click noise; as many as are visible if fewer."""
+def _ring(r: float, z: float) -> np.ndarray:
+    """(720, 3) points of the horizontal circle of radius r at height z about the world z axis."""
     a = np.linspace(0, 2 * np.pi, 720, endpoint=False)
-    pts = np.column_stack([ring_r * np.cos(a), ring_r * np.sin(a), np.full_like(a, ring_z)])
+    return np.column_stack([r * np.cos(a), r * np.sin(a), np.full_like(a, z)])
+
+
+def _clicks(rng, scene, pose: Pose, K: Intrinsics, pts: np.ndarray, n: int, noise_px: float) -> np.ndarray:
+    """n visible points of the closed curve ``pts`` ((M, 3) world, in order) spread along it,
+    projected and perturbed by click noise; as many as are visible if fewer."""
     u, v = K.project(pose.world_to_cam(pts))
     ok = _visible(scene, pose.C, pts) & (u >= 0) & (u <= K.width - 1) & (v >= 0) & (v <= K.height - 1)
     idx = np.nonzero(ok)[0]
@@ -343,14 +348,33 @@ def bowl_capture(
     click_noise_px: float = 1.5,
     n_clicks: int = 8,
     height_range_m: tuple[float, float] = (0.30, 0.45),
+    hand_tilt_deg: float | None = None,
 ) -> BowlCapture:
     """A hand-held capture of ``bowl`` holding ``food`` (None: empty) at ``level_share`` of its depth.
 
     Liquids (soup, tea) have a flat level there; heaped solids (oatmeal, rice) meet the wall there
     and rise in a lumpy dome (``scene.bowl_food``), which may stand above the rim. The camera is
-    30-45 cm above the table, ``tilt_deg`` from straight down, any yaw, roll up to 12 degrees,
+    30-45 cm above the bowl, ``tilt_deg`` from straight down, any yaw, roll up to 12 degrees,
     aimed up to 3 cm off the bowl's centre (``render.sample_pose``).
+
+    hand_tilt_deg : None = the bowl stands on the table; else it is held in a hand, 20-40 cm
+        above the table, its axis ``hand_tilt_deg`` from gravity's up towards a random azimuth
+        (``held_bowl_capture``; liquids or empty only).
     """
+    if hand_tilt_deg is not None:
+        return held_bowl_capture(
+            rng,
+            bowl,
+            food,
+            level_share,
+            tilt_deg,
+            hand_tilt_deg,
+            profile,
+            sensor,
+            click_noise_px,
+            n_clicks,
+            height_range_m,
+        )
     from client_sim import materials as Mt
     from client_sim.generate import capture_from_scene, sample_intrinsics
     from client_sim.geometry import Disc, Scene
@@ -403,9 +427,17 @@ def bowl_capture(
     K = sample_intrinsics(rng)
     pose = sample_pose(rng, sim.centre, tilt_deg, height_range_m=height_range_m)
     cap = capture_from_scene(rng, sim, K, pose, profile=profile, with_masks=food is not None, sensor=sensor)
-    rim = _clicks(rng, sim.scene, pose, K, bowl.rim_radius, bowl.floor_z + bowl.depth, n_clicks, click_noise_px)
+    rim = _clicks(rng, sim.scene, pose, K, _ring(bowl.rim_radius, bowl.floor_z + bowl.depth), n_clicks, click_noise_px)
     lev = (
-        _clicks(rng, sim.scene, pose, K, bowl.radius_at(level) * 0.999, bowl.floor_z + level, n_clicks, click_noise_px)
+        _clicks(
+            rng,
+            sim.scene,
+            pose,
+            K,
+            _ring(bowl.radius_at(level) * 0.999, bowl.floor_z + level),
+            n_clicks,
+            click_noise_px,
+        )
         if food is not None
         else np.zeros((0, 2))
     )
@@ -421,5 +453,193 @@ def bowl_capture(
         "camera_height_mm": cap.truth["scene"]["camera_height_mm"],
         "bowl_centre_cam_mm": (pose.world_to_cam(np.array([[0.0, 0.0, bowl.floor_z]]))[0] * 1e3).tolist(),
         "bowl_axis_cam": (pose.R_wc.T @ np.array([0.0, 0.0, 1.0])).tolist(),
+    }
+    return BowlCapture(cap, bowl, rim, lev, cap.instance_mask == 1, truth)
+
+
+# ----------------------------------------------------------------------------- hand-held bowls
+#
+# The bowl frame B of a held bowl: origin at its inner floor's centre, z up its axis, metres.
+# The world keeps gravity along -z (so the capture's gravity is the pose's); the bowl is turned
+# by R_hand and its foot moved to foot_w: a point p of B is at R_hand (p + floor_z e_z) + foot_w.
+
+
+def _wall_height(bowl: Bowl, r: np.ndarray) -> np.ndarray:
+    """Height of the interior surface above the inner floor at radius r (m): 0 on the flat bottom."""
+    wall = bowl.profile[1:]
+    return np.where(r <= wall[0, 0], 0.0, np.interp(r, wall[:, 0], wall[:, 1]))
+
+
+def tilted_fill_m3(bowl: Bowl, n_b: np.ndarray, c_b: float, cell_m: float = 2.5e-4) -> float:
+    """Volume (m^3) of the interior below the plane n_b . p = c_b (bowl frame B, n_b up) and the
+    rim: columns on a ``cell_m`` grid over the rim's disc (midpoint rule; the integrand is
+    continuous, so the error is far below a millilitre's thousandth)."""
+    R, H = bowl.rim_radius, bowl.depth
+    x = np.arange(-R + cell_m / 2, R, cell_m)
+    X, Y = np.meshgrid(x, x)
+    r = np.hypot(X, Y)
+    top = np.minimum((c_b - n_b[0] * X - n_b[1] * Y) / n_b[2], H)
+    col = np.where(r <= R, np.clip(top - _wall_height(bowl, np.minimum(r, R)), 0.0, None), 0.0)
+    return float(col.sum() * cell_m**2)
+
+
+def level_curve(bowl: Bowl, n_b: np.ndarray, c_b: float, n: int = 720) -> np.ndarray:
+    """(n, 3) points (bowl frame B, m) where the plane n_b . p = c_b meets the interior surface,
+    one per azimuth: the first crossing along each meridian from the submerged bottom centre."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r, z = bowl.profile[:, 0], bowl.profile[:, 1]
+    g = (n_b[0] * np.cos(a)[:, None] + n_b[1] * np.sin(a)[:, None]) * r[None, :] + n_b[2] * z[None, :] - c_b
+    k = np.argmax(g >= 0, axis=1)  # first vertex at or above the plane (k >= 1: the centre is submerged)
+    rows = np.arange(n)
+    f = -g[rows, k - 1] / (g[rows, k] - g[rows, k - 1])
+    rr = r[k - 1] + f * (r[k] - r[k - 1])
+    zz = z[k - 1] + f * (z[k] - z[k - 1])
+    return np.column_stack([rr * np.cos(a), rr * np.sin(a), zz])
+
+
+def _in_interior(bowl: Bowl, R_hand: np.ndarray, foot_w: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(N,) bool: world points (N, 3) inside the held bowl's interior (below its rim)."""
+    q = (p - foot_w) @ R_hand - np.array([0.0, 0.0, bowl.floor_z])
+    r_wall = np.interp(q[:, 2], bowl.profile[1:, 1], bowl.profile[1:, 0])
+    return (q[:, 2] >= 0.0) & (q[:, 2] <= bowl.depth) & (np.hypot(q[:, 0], q[:, 1]) <= r_wall)
+
+
+def max_hand_tilt_deg(bowl: Bowl) -> float:
+    """The largest tilt at which the held bowl holds a level liquid that covers its floor 2 mm
+    deep and stays 3 mm below the rim (``held_bowl_capture``'s limits)."""
+    return float(np.degrees(np.arctan((bowl.depth - 0.005) / (bowl.rim_radius + float(bowl.profile[1, 0])))))
+
+
+def _hand_rotation(rng: np.random.Generator, tilt_deg: float) -> np.ndarray:
+    """A rotation by tilt_deg about a horizontal axis at a random azimuth."""
+    az = rng.uniform(0, 2 * np.pi)
+    return _axis_angle(np.array([np.cos(az), np.sin(az), 0.0]), np.radians(tilt_deg))
+
+
+def held_bowl_capture(
+    rng: np.random.Generator,
+    bowl: Bowl,
+    food: str | None,
+    level_share: float,
+    tilt_deg: float,
+    hand_tilt_deg: float,
+    profile: str = "typical",
+    sensor: str = "arcore",
+    click_noise_px: float = 1.5,
+    n_clicks: int = 8,
+    height_range_m: tuple[float, float] = (0.30, 0.45),
+) -> BowlCapture:
+    """A capture of ``bowl`` held in a hand, its axis ``hand_tilt_deg`` from gravity's up, with a
+    liquid (soup, tea) or empty: the liquid's surface is level (normal to gravity), at
+    ``level_share`` of the depth on the bowl's axis, lowered if it would spill (3 mm below the
+    rim's lowest point) and raised if part of the floor would be dry (2 mm over its highest
+    point). The table is 20-40 cm below the bowl's foot (level, in depth range); no hand is drawn.
+    Truth: the fill volume under the tilted plane (``tilted_fill_m3``), level_mm = the plane's
+    height on the axis above the inner floor, the bowl's axis and the liquid's normal in the
+    camera frame.
+    """
+    from client_sim import materials as Mt
+    from client_sim.generate import capture_from_scene, sample_intrinsics
+    from client_sim.geometry import ClippedLevel, Disc, Moved, Scene
+    from client_sim.render import sample_pose
+    from client_sim.scene import NDB_NUMBERS, SimScene
+
+    if food is not None and food not in LIQUIDS:
+        raise ValueError(f"a hand-held bowl holds a liquid {LIQUIDS} or nothing, got {food!r}")
+    if not 0.0 <= hand_tilt_deg < 40.0:
+        raise ValueError(f"hand_tilt_deg must be in [0, 40), got {hand_tilt_deg}")
+    materials: list = []
+
+    def add(m) -> int:
+        materials.append(m)
+        return len(materials) - 1
+
+    R_hand = _hand_rotation(rng, hand_tilt_deg)
+    foot_w = np.array([0.0, 0.0, rng.uniform(0.20, 0.40)])
+    f = bowl.floor_z
+    to_world = lambda p: (p + np.array([0.0, 0.0, f])) @ R_hand.T + foot_w  # noqa: E731
+
+    prims = [Disc(obj=0, material=add(Mt.pick(rng, Mt.TABLE_MATERIALS)), z=0.0)]
+    bmat = add(Mt.pick(rng, Mt.BOWL_MATERIALS))
+    prims += [Moved(inner=p, R=R_hand, t=foot_w) for p in bowl.primitives(0.0, 0.0, 100, bmat)]
+    n_b = R_hand.T @ np.array([0.0, 0.0, 1.0])  # the level's normal (gravity's up) in the bowl frame
+    R, H = bowl.rim_radius, bowl.depth
+    tan_a = np.hypot(n_b[0], n_b[1]) / n_b[2]
+    items: list[dict] = []
+    vol = z0 = 0.0
+    lev = np.zeros((0, 2))
+    if food is not None:
+        z_hi = H - R * tan_a - 0.003
+        z_lo = float(bowl.profile[1, 0]) * tan_a + 0.002
+        if z_lo >= z_hi:
+            raise ValueError(f"a bowl tilted {hand_tilt_deg} degrees cannot hold a level liquid without spilling")
+        z0 = float(np.clip(level_share * H, z_lo, z_hi))
+        c_b = z0 * n_b[2]
+        vol = tilted_fill_m3(bowl, n_b, c_b)
+
+        inside = partial(_in_interior, bowl, R_hand, foot_w)
+        centre_w = to_world(np.array([[0.0, 0.0, z0]]))[0]
+        ext = R + bowl.wall
+        prims.append(
+            ClippedLevel(
+                obj=1,
+                material=add(Mt.pick(rng, Mt.FOOD_MATERIALS[food], 0.08)),
+                z=float(centre_w[2]),
+                inside=inside,
+                lo=centre_w - ext,
+                hi=centre_w + ext,
+            )
+        )
+        items.append(
+            {
+                "label": food,
+                "ndb_number": NDB_NUMBERS[food],
+                "volume_ml": vol / M3_PER_ML,
+                "envelope_volume_ml": vol / M3_PER_ML,
+                "mask_index": 1,
+                "pieces": 1,
+                "shape": "bowl_fill",
+                "fill_height_mm": z0 * 1e3,
+                "fullness": vol / bowl.capacity_m3,
+            }
+        )
+    centre = to_world(np.zeros((1, 3)))[0]
+    sim = SimScene(
+        Scene(prims, materials),
+        items,
+        [{"label": "bowl", "obj": 100, **bowl.truth()}],
+        0.0,
+        centre,
+        R + bowl.wall,
+        bowl,
+    )
+    K = sample_intrinsics(rng)
+    pose = sample_pose(rng, centre, tilt_deg, height_range_m=height_range_m)
+    cap = capture_from_scene(rng, sim, K, pose, profile=profile, with_masks=food is not None, sensor=sensor)
+    rim_w = to_world(
+        np.column_stack(
+            [R * np.cos(a := np.linspace(0, 2 * np.pi, 720, endpoint=False)), R * np.sin(a), np.full_like(a, H)]
+        )
+    )
+    rim = _clicks(rng, sim.scene, pose, K, rim_w, n_clicks, click_noise_px)
+    if food is not None:
+        curve = level_curve(bowl, n_b, c_b)
+        curve[:, :2] *= 0.999  # just inside the wall, so the wall does not hide it
+        lev = _clicks(rng, sim.scene, pose, K, to_world(curve), n_clicks, click_noise_px)
+    up_cam = pose.R_wc.T @ np.array([0.0, 0.0, 1.0])
+    truth = {
+        "kind": None if food is None else "liquid",
+        "food": food,
+        "fill_volume_ml": vol / M3_PER_ML,
+        "level_mm": z0 * 1e3,
+        "fullness": vol / bowl.capacity_m3,
+        "heap_ml": 0.0,
+        "capacity_ml": bowl.capacity_m3 / M3_PER_ML,
+        "tilt_deg": cap.truth["scene"]["tilt_deg"],
+        "hand_tilt_deg": float(hand_tilt_deg),
+        "camera_height_mm": float((pose.C[2] - centre[2]) * 1e3),
+        "bowl_centre_cam_mm": (pose.world_to_cam(centre[None])[0] * 1e3).tolist(),
+        "bowl_axis_cam": (pose.R_wc.T @ (R_hand @ np.array([0.0, 0.0, 1.0]))).tolist(),
+        "level_normal_cam": up_cam.tolist(),
     }
     return BowlCapture(cap, bowl, rim, lev, cap.instance_mask == 1, truth)

@@ -210,6 +210,65 @@ class Ellipsoid(Primitive):
 
 
 @dataclass
+class Moved(Primitive):
+    """Another primitive turned and moved: a point p of ``inner``'s frame is at R p + t in the
+    world (R's columns are the inner frame's axes in world coordinates). Rays keep their
+    parameter t under a rigid motion, so hits and depths are the inner primitive's."""
+
+    inner: Primitive | None = None
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        self.obj, self.material = self.inner.obj, self.inner.material
+
+    def _local(self, p: np.ndarray) -> np.ndarray:
+        return (p - self.t) @ self.R
+
+    def bounds(self):
+        lo, hi = self.inner.bounds()
+        c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        w = c @ self.R.T + self.t
+        return w.min(axis=0), w.max(axis=0)
+
+    def intersect(self, o, d):
+        return self.inner.intersect(self._local(o), d @ self.R)
+
+    def normal(self, p):
+        return self.inner.normal(self._local(p)) @ self.R.T
+
+    def pattern(self, p):
+        return self.inner.pattern(self._local(p))
+
+
+@dataclass
+class ClippedLevel(Primitive):
+    """The horizontal plane at height z where ``inside`` (world points (N, 3) -> (N,) bool)
+    holds: a liquid's free surface in a container of any pose; ``lo``, ``hi`` bound it."""
+
+    z: float = 0.0
+    inside: Callable[[np.ndarray], np.ndarray] | None = None
+    lo: np.ndarray = field(default_factory=lambda: -np.ones(3))
+    hi: np.ndarray = field(default_factory=lambda: np.ones(3))
+
+    def bounds(self):
+        return np.array([self.lo[0], self.lo[1], self.z]), np.array([self.hi[0], self.hi[1], self.z])
+
+    def intersect(self, o, d):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (self.z - o[..., 2]) / d[..., 2]
+        ok = np.isfinite(t) & (t > _EPS_T)
+        p = o + np.where(ok, t, 0.0)[..., None] * d
+        ok &= self.inside(p.reshape(-1, 3)).reshape(ok.shape)
+        return np.where(ok, t, np.inf)
+
+    def normal(self, p):
+        n = np.zeros_like(p)
+        n[..., 2] = 1.0
+        return n
+
+
+@dataclass
 class Box(Primitive):
     """Box with half extents ``half`` along the columns of R, centred at ``center``."""
 

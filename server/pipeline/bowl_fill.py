@@ -50,9 +50,15 @@ from server.pipeline.bowl_template import BowlTemplate
 
 FoodKind = Literal["liquid", "solid"]
 MIN_CLICKS = 5
-# A level table holds a bowl upright to about a degree; a phone's accelerometer at rest is
-# good to a few tenths of a degree: the gravity prior on the bowl's axis.
-_GRAVITY_SD_RAD = np.radians(2.0)
+# A bowl on a table stands along the table's normal: a table a person eats from is level to
+# about half a degree (a larger slope shows as a liquid running off), and a phone's
+# accelerometer at rest gives gravity to about 0.2 degrees (0.03 m/s^2 of 9.81): the prior on
+# the axis of a bowl on a table.
+_GRAVITY_SD_RAD = np.radians(float(np.hypot(0.5, 0.2)))
+# A held bowl's axis is free; the clicks choose it over the table's when the better fit its
+# two extra degrees of freedom buy is beyond chance: chi-square, 2 dof, p = 0.001.
+_HELD_CHI2 = 13.8
+_CURVE_AZIMUTHS = 180  # samples of the level curve of a tilted bowl (2 degrees apart)
 _EDGE_CORR_PTS = 10.0  # edge points along an ellipse that share one sub-pixel bias
 
 
@@ -196,7 +202,8 @@ def _fit_circles(
 ):
     """Rim centre, axis and level fitted to points on the rim's and the level's images (Sampson
     distances), with the axis held near gravity's up when known. corr: points that share one
-    error (edge points along an ellipse), for the sd. Returns (pose, level, rms_px, level_sd)."""
+    error (edge points along an ellipse), for the sd. Returns (pose, level, rms_px, level_sd,
+    (sum of squared pixel residuals, sum of squared prior residuals))."""
     a0 = pose0.axis
     rim_c0 = pose0.circle_centre(t.depth_mm)
 
@@ -228,16 +235,136 @@ def _fit_circles(
         sd_h = float(np.sqrt(max(cov[5, 5], 0.0)))
     except np.linalg.LinAlgError:
         sd_h = t.depth_mm
-    return BowlPose(rim_c - t.depth_mm * axis, axis), h, sigma, sd_h
+    e = residuals(fit.x, 1.0)
+    return (
+        BowlPose(rim_c - t.depth_mm * axis, axis),
+        h,
+        sigma,
+        sd_h,
+        (float(e[:n_pts] @ e[:n_pts]), float(e[n_pts:] @ e[n_pts:])),
+    )
+
+
+def _polyline_px(points_px: np.ndarray, poly_px: np.ndarray) -> np.ndarray:
+    """(N,) signed distances (pixels) of points to the closed polyline (M, 2): to its nearest
+    segment, positive on the segments' left."""
+    a = poly_px
+    b = np.roll(poly_px, -1, axis=0)
+    ab = b - a
+    ap = points_px[:, None, :] - a[None]
+    f = np.clip(np.einsum("nmk,mk->nm", ap, ab) / np.maximum(np.einsum("mk,mk->m", ab, ab), 1e-12), 0.0, 1.0)
+    d = ap - f[..., None] * ab[None]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    j = np.argmin(dist, axis=1)
+    rows = np.arange(len(points_px))
+    side = np.sign(ab[j, 0] * ap[rows, j, 1] - ab[j, 1] * ap[rows, j, 0])
+    return dist[rows, j] * np.where(side == 0, 1.0, side)
+
+
+@dataclass(frozen=True)
+class _Held:
+    """A held bowl's fit: its pose, the level's height on its axis and its plane in the bowl frame."""
+
+    pose: BowlPose
+    level_mm: float
+    normal_b: np.ndarray
+    offset_mm: float
+    sigma_px: float
+    chi2_px: float
+    volume_ml: float
+    volume_sd_ml: float
+
+
+def _fit_held(
+    t: BowlTemplate,
+    K: Intrinsics,
+    rim: np.ndarray,
+    lev: np.ndarray,
+    pose0: BowlPose,
+    up: np.ndarray,
+    z0: float,
+    corr: float = 1.0,
+) -> _Held:
+    """A bowl whose axis is free (held in a hand, tilted on a plate) holding a liquid whose
+    surface is level: the plane normal to gravity's ``up``. Rim centre, axis and the plane's
+    height on the axis fitted to the rim points (Sampson distances to the rim's conic) and the
+    level points (distances to the image of the curve where that plane meets the template's
+    surface). The volume is the template's interior below the plane; its sd is propagated
+    from the fit's covariance (``corr`` as in _fit_circles)."""
+    a0 = pose0.axis
+    rim_c0 = pose0.circle_centre(t.depth_mm)
+    H, R = t.depth_mm, t.rim_radius_mm
+
+    def unpack(x):
+        axis = _rotate_axis(a0, x[3:5])
+        pose = BowlPose(rim_c0 + x[:3] - H * axis, axis)
+        n_b = pose.basis().T @ up
+        return pose, n_b, float(x[5]) * n_b[2]
+
+    def residuals(x, sigma):
+        pose, n_b, c = unpack(x)
+        e_rim = sampson_px(projected_conic(K, pose.circle_centre(H), pose.axis, R), rim)
+        u, v = K.project(pose.to_camera(t.level_curve_mm(n_b, c, _CURVE_AZIMUTHS)))
+        e_lev = _polyline_px(lev, np.column_stack([u, v]))
+        return np.concatenate([e_rim, e_lev]) / sigma
+
+    n_pts = len(rim) + len(lev)
+    sigma, fit = 1.0, None
+    x0 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, z0])
+    for _ in range(2):
+        fit = least_squares(residuals, x0 if fit is None else fit.x, args=(sigma,), method="lm", x_scale="jac")
+        e_px = residuals(fit.x, 1.0)
+        sigma = max(float(np.sqrt(np.sum(e_px**2) / max(n_pts - 6, 1))), 0.2)
+    pose, n_b, c = unpack(fit.x)
+    e_px = residuals(fit.x, 1.0)
+
+    def volume(x):
+        _, nb, cc = unpack(x)
+        return t.volume_below_plane_ml(nb, cc)
+
+    V = volume(fit.x)
+    try:
+        cov = np.linalg.inv(fit.jac.T @ fit.jac / corr)
+        g = np.zeros(6)
+        for i in range(6):
+            dx = np.zeros(6)
+            dx[i] = 1e-4 * max(abs(fit.x[i]), 1.0)
+            g[i] = (volume(fit.x + dx) - volume(fit.x - dx)) / (2 * dx[i])
+        sd_v = float(np.sqrt(max(g @ cov @ g, 0.0)))
+    except np.linalg.LinAlgError:
+        sd_v = V
+    return _Held(pose, float(fit.x[5]), n_b, c, sigma, float(e_px @ e_px), V, sd_v)
+
+
+def _held_fit(t, K, rim, lev, table_pose, up, h0) -> _Held:
+    """The held model from the best of three starts: the table model's pose and both circles
+    the rim's ellipse allows (the bowl's axis may be far from gravity)."""
+    starts = [table_pose] + [
+        BowlPose(c - t.depth_mm * n, n) for c, n in circle_poses(conic_of_points(rim), K, t.rim_radius_mm)
+    ]
+    fits = []
+    for p0 in starts:
+        try:
+            fits.append(_fit_held(t, K, rim, lev, p0, up, h0))
+        except (np.linalg.LinAlgError, ValueError, DegenerateGeometry):
+            continue
+    if not fits:
+        raise DegenerateGeometry("the rim and level points fit no pose of the bowl")
+    return min(fits, key=lambda f: f.chi2_px)
 
 
 def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
     """Fill level and volume from rim and level points (no depth); see the module docstring.
 
-    refine : with the rgb image, the clicked circles are then found in the image itself (the
-        rim's inner edge and the food's edge against the wall, bowl_rim; the food mask's
-        boundary when given) and the fit repeated on those hundreds of edge points; kept only
-        when the clicks agree with it (within three times their own scatter).
+    Two models of the bowl's pose: on a table (its axis along gravity's up, to the table's
+    levelness) with the level a coaxial circle, and held (the axis free) with the level where
+    the plane normal to gravity meets the template's surface. The held one is taken when its
+    fit is better beyond chance (_HELD_CHI2); it needs gravity.
+
+    refine : with the rgb image, the clicked curves are then found in the image itself (the
+        rim's inner edge and, for a bowl on a table, the food's edge against the wall, bowl_rim;
+        the food mask's boundary when given) and the fit repeated on those hundreds of edge
+        points; kept only when the clicks agree with it (within three times their own scatter).
     """
     t, K = inputs.template, inputs.rgb_intrinsics
     rim = _points(inputs.rim_points, "rim_points")
@@ -253,13 +380,34 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
         )
         for h in hs
     ]
-    pose, h, sigma, sd_h = _fit_circles(t, K, rim, lev, pose0, up, float(hs[int(np.argmin(costs))]))
-    diagnostics = {"click_rms_px": sigma, "edges": False}
+    pose, h, sigma, sd_h, (chi_px, chi_prior) = _fit_circles(
+        t, K, rim, lev, pose0, up, float(hs[int(np.argmin(costs))])
+    )
+    diagnostics = {"click_rms_px": sigma, "edges": False, "model": "table"}
+    held = None
+    if up is not None:
+        cand = _held_fit(t, K, rim, lev, pose, up, h)
+        s2 = cand.sigma_px**2
+        gain = (chi_px / s2 + chi_prior) - cand.chi2_px / s2
+        diagnostics["held_chi2_gain"] = float(gain)
+        if gain > _HELD_CHI2:
+            held = cand
+            diagnostics.update(model="held", click_rms_px=cand.sigma_px)
+    if held is not None:
+        if refine and inputs.rgb is not None:
+            rim_e = _rim_edges_near(inputs, held.pose)
+            if rim_e is not None:
+                h2 = _fit_held(t, K, np.vstack([rim, rim_e]), lev, held.pose, up, held.level_mm, corr=_EDGE_CORR_PTS)
+                c_rim = projected_conic(K, h2.pose.circle_centre(t.depth_mm), h2.pose.axis, t.rim_radius_mm)
+                if float(np.sqrt(np.mean(sampson_px(c_rim, rim) ** 2))) < 3.0 * max(held.sigma_px, 1.0):
+                    held = h2
+                    diagnostics.update(edges=True, rim_edge_points=len(rim_e))
+        return _held_result(inputs, held, diagnostics)
     if refine and inputs.rgb is not None:
         found = _edges_near(inputs, pose, h)
         if found is not None:
             rim_e, lev_e = found
-            p2, h2, s2, sd2 = _fit_circles(
+            p2, h2, s2, sd2, _ = _fit_circles(
                 t, K, np.vstack([rim, rim_e]), np.vstack([lev, lev_e]), pose, up, h, corr=_EDGE_CORR_PTS
             )
             c_rim = projected_conic(K, p2.circle_centre(t.depth_mm), p2.axis, t.rim_radius_mm)
@@ -270,17 +418,6 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
                 diagnostics.update(edges=True, edge_rms_px=s2, rim_edge_points=len(rim_e), level_edge_points=len(lev_e))
     V = float(t.volume_ml(h))
     dVdh = np.pi * float(t.radius_mm_at(h)) ** 2 / 1000.0
-    warnings = []
-    if inputs.kind == "solid":
-        warnings.append(
-            "a solid's heap above the level where it meets the wall is not seen without depth: the volume "
-            "is that of the level (send depth to include the heap)"
-        )
-    if sigma > 4.0:
-        warnings.append(
-            f"the clicked points lie {sigma:.1f} px from the bowl's rim and level circles on average: "
-            "check that they are on the rim's inner edge and on the food's edge against the wall"
-        )
     diagnostics.update(level_mm_sd=sd_h, camera_tilt_deg=pose.tilt_deg)
     return FillResult(
         method="clicked",
@@ -292,8 +429,64 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
         heap_ml=0.0,
         pose=pose,
         diagnostics=diagnostics,
+        warnings=_click_warnings(inputs, sigma),
+    )
+
+
+def _click_warnings(inputs: FillInputs, sigma: float) -> tuple[str, ...]:
+    warnings = []
+    if inputs.kind == "solid":
+        warnings.append(
+            "a solid's heap above the level where it meets the wall is not seen without depth: the volume "
+            "is that of the level (send depth to include the heap)"
+        )
+    if sigma > 4.0:
+        warnings.append(
+            f"the clicked points lie {sigma:.1f} px from the bowl's rim and level curves on average: "
+            "check that they are on the rim's inner edge and on the food's edge against the wall"
+        )
+    return tuple(warnings)
+
+
+def _held_result(inputs: FillInputs, held: _Held, diagnostics: dict) -> FillResult:
+    t = inputs.template
+    up_b = held.normal_b / np.linalg.norm(held.normal_b)
+    tilt = float(np.degrees(np.arccos(np.clip(up_b[2], -1.0, 1.0))))
+    diagnostics.update(axis_from_gravity_deg=tilt, camera_tilt_deg=held.pose.tilt_deg)
+    warnings = list(_click_warnings(inputs, held.sigma_px))
+    warnings.append(
+        f"the bowl's axis is {tilt:.0f} degrees from gravity's up (held, or tilted): the level is the plane "
+        "normal to gravity; level_mm is its height on the bowl's axis"
+    )
+    V = held.volume_ml
+    return FillResult(
+        method="clicked",
+        fill_volume_ml=V,
+        fill_volume_ml_sd=_fill_sd(t, V, held.volume_sd_ml, inputs.capacity_ml_sd),
+        fullness=V / t.capacity_ml,
+        level_mm=held.level_mm,
+        kind=inputs.kind,
+        heap_ml=0.0,
+        pose=held.pose,
+        diagnostics=diagnostics,
         warnings=tuple(warnings),
     )
+
+
+def _rim_edges_near(inputs: FillInputs, pose: BowlPose) -> np.ndarray | None:
+    """The rim's inner edge points in the rgb near the rim's image at ``pose`` (bowl_rim), or None
+    when they are not found along most of it."""
+    from server.pipeline.bowl_rim import rim_edge_points
+
+    t, K = inputs.template, inputs.rgb_intrinsics
+    rim = rim_edge_points(inputs.rgb, K, pose, t.rim_radius_mm, t.depth_mm)
+    if rim is None:
+        return None
+    c_rim = projected_conic(K, pose.circle_centre(t.depth_mm), pose.axis, t.rim_radius_mm)
+    on = np.abs(sampson_px(c_rim, rim.inner_px)) < 2.0
+    if on.sum() < 0.6 * 360:
+        return None
+    return rim.inner_px[on]
 
 
 def _edges_near(inputs: FillInputs, pose: BowlPose, level_mm: float) -> tuple[np.ndarray, np.ndarray] | None:

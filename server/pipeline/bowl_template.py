@@ -14,6 +14,8 @@ every volume here is an exact sum of frustums; a smooth profile is passed as a d
       .diameter_mm .depth_mm .capacity_ml
       .volume_ml(height_mm)                  fill volume up to a level (vectorised)
       .height_mm_for(volume_ml)              its inverse (vectorised, exact per frustum)
+      .volume_below_plane_ml(normal, offset)  fill volume under a tilted level (a hand-held bowl)
+      .level_curve_mm(normal, offset)        where that level meets the interior surface
       .radius_mm_at(height_mm)               the level's circle
       .wall_height_mm(radius_mm)             interior surface height over a radius
       .levels(step_mm) / .volume_levels(step_ml)
@@ -182,6 +184,48 @@ class BowlTemplate:
         t = np.where(np.isfinite(t), t, 0.0)
         return np.clip(z[i] + np.clip(t, 0.0, np.maximum(dz, 0.0)), 0.0, self.depth_mm)
 
+    def volume_below_plane_ml(self, normal: np.ndarray, offset_mm: float, n_radii: int = 2000) -> float:
+        """Interior volume (mL) below the plane ``normal . p = offset_mm`` (bowl frame, mm;
+        ``normal`` pointing up, normal[2] > 0), up to the rim: a liquid in a tilted bowl.
+
+        In columns over the rim's disc: a column at (r, theta) holds the liquid from the wall's
+        height w(r) up to the plane or the rim, whichever is lower. Its integral over theta has
+        a closed form (the plane's height is linear in cos theta), the one over r is a
+        trapezoid sum on ``n_radii`` radii; an upright plane gives ``volume_ml`` to 1e-5.
+        """
+        n = np.asarray(normal, dtype=np.float64).reshape(3)
+        n = n / np.linalg.norm(n)
+        if n[2] <= 0.05:
+            raise InvalidInput("a liquid's level must face up in the bowl (its normal within 87 degrees of the axis)")
+        R, H = self.rim_radius_mm, self.depth_mm
+        r = np.linspace(0.0, R, n_radii)
+        w = np.minimum(self.wall_height_mm(r), H)
+        b = np.hypot(n[0], n[1]) * r / n[2]  # the plane's rise across the column's circle
+        z0 = offset_mm / n[2]  # the plane's height on the axis
+        ring = _above_cosine(z0 - w, b) - _above_cosine(np.full_like(r, z0 - H), b)
+        return float(np.trapezoid(r * ring, r) / MM3_PER_ML)
+
+    def level_curve_mm(self, normal: np.ndarray, offset_mm: float, n_azimuth: int = 180) -> np.ndarray:
+        """(n_azimuth, 3) points (bowl frame, mm) where the plane ``normal . p = offset_mm`` meets
+        the interior surface, one per azimuth: the first crossing along each meridian from the
+        bottom centre (the rim's point where the plane passes above it, the centre where the
+        plane is below it). An upright plane gives the level's circle."""
+        n = np.asarray(normal, dtype=np.float64).reshape(3)
+        n = n / np.linalg.norm(n)
+        a = np.linspace(0.0, 2 * np.pi, n_azimuth, endpoint=False)
+        r, z = self.radius_mm, self.height_mm
+        g = (n[0] * np.cos(a)[:, None] + n[1] * np.sin(a)[:, None]) * r[None, :] + n[2] * z[None, :] - offset_mm
+        above = g >= 0
+        k = np.where(above.any(axis=1), np.argmax(above, axis=1), len(r) - 1)
+        k = np.maximum(k, 1)
+        rows = np.arange(n_azimuth)
+        g0, g1 = g[rows, k - 1], g[rows, k]
+        f = np.clip(np.where(g1 != g0, -g0 / np.where(g1 != g0, g1 - g0, 1.0), 1.0), 0.0, 1.0)
+        f = np.where(g0 >= 0, 0.0, f)  # the centre is above the plane: a dry bottom
+        rr = r[k - 1] + f * (r[k] - r[k - 1])
+        zz = z[k - 1] + f * (z[k] - z[k - 1])
+        return np.column_stack([rr * np.cos(a), rr * np.sin(a), zz])
+
     # ------------------------------------------------------------------ levels for the API
 
     def levels(self, step_mm: float = 2.0) -> list[dict]:
@@ -310,3 +354,12 @@ class BowlTemplate:
             hi = np.where(above, hi, mid)
         out[sel[ok]] = 0.5 * (lo + hi)
         return out
+
+
+def _above_cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """integral over theta in [0, 2 pi) of max(0, a - b cos theta), b >= 0 (elementwise)."""
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = np.arccos(np.clip(np.where(b > 0, a / b, 0.0), -1.0, 1.0))
+    cut = 2.0 * ((np.pi - t0) * a + b * np.sin(t0))
+    return np.where(a >= b, 2.0 * np.pi * a, np.where(a <= -b, 0.0, cut))
