@@ -8,6 +8,7 @@ import pytest
 
 from client_sim.bowls import TABLE1, Meridian, bowl_capture, marker_positions, ruler_photo, table1_bowl, tape_points
 from client_sim.scene import M3_PER_ML, Bowl
+from server.pipeline.bowl_template import BowlTemplate
 
 
 @pytest.mark.parametrize("index", range(1, 10))
@@ -88,3 +89,25 @@ def test_bowl_capture_truth_and_clicks(food, share):
     ring = np.column_stack([u, v])
     dist = np.min(np.linalg.norm(bc.rim_points[:, None, :] - ring[None], axis=2), axis=1)
     assert len(bc.rim_points) >= 5 and np.max(dist) < 0.1  # 2000 samples round the rim: 0.1 px apart
+
+
+def test_held_bowl_capture_truth_and_clicks():
+    b = table1_bowl(6)
+    bc = bowl_capture(np.random.default_rng(7), b, "tea", 0.5, 10.0, click_noise_px=0.0, hand_tilt_deg=15.0)
+    t = bc.truth
+    axis, up = np.array(t["bowl_axis_cam"]), np.array(t["level_normal_cam"])
+    assert np.degrees(np.arccos(axis @ up)) == pytest.approx(15.0, abs=1e-6)
+    # the accelerometer reads gravity normal to the level, to its 0.03 m/s^2 noise
+    g = np.array(bc.capture.metadata.gravity)
+    assert np.degrees(np.arccos(-g @ up / np.linalg.norm(g))) < 1.0
+    # the truth's grid sum against the template's closed-form-in-azimuth integral (the volume
+    # depends on the tilt's size only): two integrations of the same solid agree to 1e-4
+    a = np.radians(15.0)
+    T = BowlTemplate(b.profile[:, 0] * 1e3, b.profile[:, 1] * 1e3)
+    v = T.volume_below_plane_ml([np.sin(a), 0.0, np.cos(a)], t["level_mm"] * np.cos(a))
+    assert t["fill_volume_ml"] == pytest.approx(v, rel=1e-4)
+    assert t["fill_volume_ml"] != pytest.approx(b.volume_to(t["level_mm"] / 1e3) / M3_PER_ML, rel=0.01)
+    # noiseless level clicks are the level curve's images, seen where the rim does not hide them
+    assert len(bc.level_points) >= 5 and len(bc.rim_points) >= 5
+    with pytest.raises(ValueError, match="liquid"):
+        bowl_capture(np.random.default_rng(7), b, "rice", 0.5, 10.0, hand_tilt_deg=10.0)

@@ -20,7 +20,7 @@ from server.pipeline.bowl_fill import (
     measure_fill,
     pose_from_rim_points,
 )
-from server.pipeline.bowl_pose import circle_polygon, circle_poses, conic_of_points
+from server.pipeline.bowl_pose import BowlPose, circle_polygon, circle_poses, conic_of_points
 from server.pipeline.bowl_template import BowlTemplate
 
 K = Intrinsics(fx=500.0, fy=500.0, cx=320.0, cy=240.0, width=640, height=480)
@@ -161,3 +161,58 @@ def test_rgbd_capture_of_a_heap_counts_its_dome():
     # and a method that left the dome out would miss by over 20 %
     assert res.fill_volume_ml == pytest.approx(bc.truth["fill_volume_ml"], rel=0.08)
     assert res.heap_ml > 0.5 * bc.truth["heap_ml"]
+
+
+def held_pose(tilt_deg: float, hand_deg: float):
+    """A bowl 400 mm in front of the camera, its axis ``tilt_deg`` from the line of sight, and
+    gravity's up ``hand_deg`` from the axis, towards the camera's x (the bowl held tilted)."""
+    bottom, axis = camera_pose(tilt_deg)
+    e = np.array([1.0, 0.0, 0.0]) - axis[0] * axis
+    e /= np.linalg.norm(e)
+    h = math.radians(hand_deg)
+    return bottom, axis, math.cos(h) * axis + math.sin(h) * e
+
+
+@pytest.mark.parametrize("tilt, hand, level", [(10.0, 12.0, 25.0), (20.0, 18.0, 30.0)])
+def test_clicked_points_on_a_held_bowl(tilt, hand, level):
+    """Exact clicks on a frustum held tilted: the rim's circle, and the curve where the level
+    (normal to gravity) meets the wall. The table's model cannot fit them; the held one does."""
+    bottom, axis, up = held_pose(tilt, hand)
+    pose = BowlPose(bottom, axis)
+    n_b = pose.basis().T @ up
+    c = level * n_b[2]
+    rim = circle_polygon(K, bottom + T.depth_mm * axis, axis, T.rim_radius_mm, 10)
+    curve = pose.to_camera(T.level_curve_mm(n_b, c, 10))
+    u, v = K.project(curve)
+    lev = np.column_stack([u, v])
+    res = fill_from_clicks(FillInputs(T, K, rim_points=rim, level_points=lev, gravity=-9.81 * up, kind="liquid"))
+    truth = T.volume_below_plane_ml(n_b, c)
+    assert res.diagnostics["model"] == "held"
+    # exact clicks, but the level curve is a 180-point polyline: its chords are 0.1 px off
+    assert res.fill_volume_ml == pytest.approx(truth, rel=5e-3)
+    assert res.level_mm == pytest.approx(level, abs=0.3)
+    assert np.degrees(np.arccos(np.clip(res.pose.axis @ axis, -1.0, 1.0))) < 0.2
+
+
+def test_a_simulated_held_capture_end_to_end():
+    """client_sim's hand-held bowl (axis 15 degrees from gravity, level liquid, accelerometer
+    noise) through measure_fill without depth, clicks without noise."""
+    bc = bowl_capture(
+        np.random.default_rng(2), _frustum_bowl(), "soup", 0.45, 12.0, click_noise_px=0.0, hand_tilt_deg=15.0
+    )
+    cap = bc.capture
+    res = measure_fill(
+        FillInputs(
+            T,
+            cap.rgb_intrinsics,
+            rgb=cap.rgb,
+            gravity=tuple(cap.metadata.gravity),
+            rim_points=bc.rim_points,
+            level_points=bc.level_points,
+            kind="liquid",
+        )
+    )
+    assert res.diagnostics["model"] == "held"
+    # noiseless clicks: left are gravity's noise (0.2 degrees tilts the level ~0.2 mm across the
+    # bowl) and the rim edges' sub-pixel bias: 2 %
+    assert res.fill_volume_ml == pytest.approx(bc.truth["fill_volume_ml"], rel=0.02)

@@ -100,3 +100,52 @@ def test_rays_meet_a_cylinder_and_a_sphere_where_closed_forms_say():
 def test_bad_profiles_are_refused(r, z, what):
     with pytest.raises(InvalidInput, match=what):
         BowlTemplate(r, z)
+
+
+@pytest.mark.parametrize("tilt_deg, level", [(0.0, 20.0), (12.0, 20.0), (20.0, 12.0)])
+def test_volume_under_a_tilted_level_in_a_spherical_cap(tilt_deg, level):
+    """A sphere cut by any plane is a spherical cap: the liquid in a tilted hemispherical-ish bowl
+    (while the plane stays below the rim) has a closed form whatever the tilt."""
+    Rs, H = 80.0, 40.0
+    t = cap_template(Rs, H)
+    a = math.radians(tilt_deg)
+    n = np.array([math.sin(a) * math.cos(0.7), math.sin(a) * math.sin(0.7), math.cos(a)])
+    c = float(n @ np.array([0.0, 0.0, level]))  # through the axis at height `level`
+    d = abs(float(n @ np.array([0.0, 0.0, Rs])) - c)  # the sphere's centre from the plane
+    # the plane stays below the rim: its highest point over the rim's disc
+    assert level + t.rim_radius_mm * math.tan(a) < H
+    # polyline inside the sphere (1e-6) and 2000 radii (trapezoid, ~1e-6): 1e-5
+    assert t.volume_below_plane_ml(n, c) == pytest.approx(cap_volume_ml(Rs, Rs - d), rel=1e-5)
+
+
+def test_volume_under_a_tilted_level_in_a_frustum_against_a_fine_grid():
+    t = BowlTemplate([0.0, 30.0, 65.0], [0.0, 0.0, 50.0])
+    a = math.radians(15.0)
+    n = np.array([0.0, math.sin(a), math.cos(a)])
+    c = 22.0 * n[2]
+    # reference: the same columns summed on a 0.1 mm Cartesian grid (midpoint rule)
+    g = np.arange(-65.0 + 0.05, 65.0, 0.1)
+    X, Y = np.meshgrid(g, g)
+    r = np.hypot(X, Y)
+    w = np.where(r <= 30.0, 0.0, (r - 30.0) * 50.0 / 35.0)
+    top = np.minimum((c - n[1] * Y) / n[2], 50.0)
+    ref = float(np.sum(np.where(r <= 65.0, np.clip(top - w, 0.0, None), 0.0)) * 0.01 / 1000.0)
+    # the grid's ragged edge at the rim holds no liquid (the plane is below it there): ~1e-4
+    assert t.volume_below_plane_ml(n, c) == pytest.approx(ref, rel=2e-4)
+    # upright, it is the exact frustum sum
+    assert t.volume_below_plane_ml([0, 0, 1], 22.0) == pytest.approx(float(t.volume_ml(22.0)), rel=1e-5)
+    # past the rim the liquid spills: never more than the capacity
+    assert t.volume_below_plane_ml(n, 80.0) == pytest.approx(t.capacity_ml, rel=1e-5)
+
+
+def test_level_curve_lies_on_the_plane_and_the_wall():
+    t = BowlTemplate([0.0, 30.0, 65.0], [0.0, 0.0, 50.0])
+    a = math.radians(18.0)
+    n = np.array([math.sin(a), 0.0, math.cos(a)])
+    c = 25.0 * n[2]
+    p = t.level_curve_mm(n, c, 90)
+    np.testing.assert_allclose(p @ n, c, atol=1e-9)
+    np.testing.assert_allclose(np.hypot(p[:, 0], p[:, 1]), t.radius_mm_at(p[:, 2]), atol=1e-9)
+    flat = t.level_curve_mm([0, 0, 1], 25.0, 36)  # upright: the level's circle
+    np.testing.assert_allclose(flat[:, 2], 25.0, atol=1e-9)
+    np.testing.assert_allclose(np.hypot(flat[:, 0], flat[:, 1]), t.radius_mm_at(25.0), atol=1e-9)
