@@ -395,13 +395,29 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
             diagnostics.update(model="held", click_rms_px=cand.sigma_px)
     if held is not None:
         if refine and inputs.rgb is not None:
+            from server.pipeline.bowl_rim import level_curve_edge_points
+
             rim_e = _rim_edges_near(inputs, held.pose)
+            c_rim = projected_conic(K, held.pose.circle_centre(t.depth_mm), held.pose.axis, t.rim_radius_mm)
+            found = level_curve_edge_points(
+                inputs.rgb, K, held.pose, t, held.normal_b, held.offset_mm, 3.0, c_rim, inputs.food_mask
+            )
+            lev_e = found[0] if found is not None else np.zeros((0, 2))
             if rim_e is not None:
-                h2 = _fit_held(t, K, np.vstack([rim, rim_e]), lev, held.pose, up, held.level_mm, corr=_EDGE_CORR_PTS)
+                h2 = _fit_held(
+                    t,
+                    K,
+                    np.vstack([rim, rim_e]),
+                    np.vstack([lev, lev_e]),
+                    held.pose,
+                    up,
+                    held.level_mm,
+                    corr=_EDGE_CORR_PTS,
+                )
                 c_rim = projected_conic(K, h2.pose.circle_centre(t.depth_mm), h2.pose.axis, t.rim_radius_mm)
                 if float(np.sqrt(np.mean(sampson_px(c_rim, rim) ** 2))) < 3.0 * max(held.sigma_px, 1.0):
                     held = h2
-                    diagnostics.update(edges=True, rim_edge_points=len(rim_e))
+                    diagnostics.update(edges=True, rim_edge_points=len(rim_e), level_edge_points=len(lev_e))
         return _held_result(inputs, held, diagnostics)
     if refine and inputs.rgb is not None:
         found = _edges_near(inputs, pose, h)
@@ -571,7 +587,15 @@ def fill_from_area_ratio(inputs: FillInputs, n_levels: int = 19) -> FillResult:
 
 
 def fill_from_depth(inputs: FillInputs) -> FillResult:
-    """RGB-D: see the module docstring and server.pipeline.bowl_depth."""
+    """RGB-D: see the module docstring, server.pipeline.bowl_depth (a bowl on a table) and
+    server.pipeline.bowl_held (a bowl held above it, or with no table in view)."""
     from server.pipeline.bowl_depth import fill_with_depth
+    from server.pipeline.bowl_held import fill_held_with_depth, is_held
 
+    if (
+        inputs.depth_intrinsics is not None
+        and inputs.rgb is not None
+        and is_held(inputs.depth_m, inputs.depth_intrinsics, inputs.gravity, inputs.template, inputs.confidence)
+    ):
+        return fill_held_with_depth(inputs)
     return fill_with_depth(inputs)

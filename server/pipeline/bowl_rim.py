@@ -10,6 +10,8 @@ normal's gradient peaks nearest to the two ellipses become the edge points, to w
 caller fits the pose.
 
     rim_edge_points(rgb, K, pose, R) -> RimEdges (inner and outer edge points, lip width w)
+    level_edge_points(...)            the food's edge against the wall: a level circle
+    level_curve_edge_points(...)      the same for a tilted bowl: where a level plane meets the wall
 """
 
 from __future__ import annotations
@@ -283,3 +285,80 @@ def level_edge_points(
     if len(pts) < 20:
         return None
     return pts, best_h
+
+
+def visible_curve_points(K: Intrinsics, pose: BowlPose, template, pts_b: np.ndarray):
+    """Pixels and image normals of the points ``pts_b`` ((n, 3) bowl frame, mm, on the interior
+    surface) the camera sees: those whose line of sight meets no wall of the template first.
+    The normals are the images of the points' outward radial direction."""
+    rad = pts_b[:, :2] / np.maximum(np.linalg.norm(pts_b[:, :2], axis=1, keepdims=True), 1e-9)
+    out = pts_b + 0.5 * np.column_stack([rad, np.zeros(len(pts_b))])
+    u0, v0 = K.project(pose.to_camera(pts_b))
+    u1, v1 = K.project(pose.to_camera(out))
+    p0 = np.column_stack([u0, v0])
+    nrm = np.column_stack([u1, v1]) - p0
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-9)
+    cam_b = pose.to_bowl(np.zeros((1, 3)))[0]
+    target = pts_b * np.array([0.98, 0.98, 1.0])  # slightly inside, towards the axis
+    d = target - cam_b
+    t = template.intersect_rays(np.broadcast_to(cam_b, d.shape), d, n_steps=48)
+    hit_z = cam_b[2] + t * d[:, 2]
+    seen = np.isfinite(t) & (hit_z <= pts_b[:, 2] + 0.3)
+    return p0[seen], nrm[seen]
+
+
+def level_curve_edge_points(
+    rgb: np.ndarray,
+    K: Intrinsics,
+    pose: BowlPose,
+    template,
+    normal_b: np.ndarray,
+    offset_mm: float,
+    window_mm: float = 4.0,
+    rim_conic: np.ndarray | None = None,
+    food_mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, float] | None:
+    """Points on the edge where a liquid meets the wall of a tilted bowl: the curve where the
+    level plane ``normal_b . p = offset`` (bowl frame) meets the template's surface, for offsets
+    across +- window_mm; the one along which the gradient (or the food mask's boundary) is
+    strongest on its visible part is taken, and its gradient peaks become the points, as in
+    level_edge_points. Returns (points (n, 2), the best offset) or None."""
+    grad = _gradient(rgb) if food_mask is None else _mask_edges(food_mask)
+    H_img, W_img = grad.shape
+
+    def visible(c: float, n: int):
+        p, nrm = visible_curve_points(K, pose, template, template.level_curve_mm(normal_b, c, n))
+        ok = (p[:, 0] >= 4) & (p[:, 0] <= W_img - 5) & (p[:, 1] >= 4) & (p[:, 1] <= H_img - 5)
+        if rim_conic is not None and ok.any():
+            ok &= np.abs(sampson_px(rim_conic, p)) > 1.5
+        return p[ok], nrm[ok]
+
+    def score(c: float) -> float:
+        p, _ = visible(c, 120)
+        if len(p) < 30:
+            return -np.inf
+        g = cv2.remap(grad, p[:, 0:1].astype(np.float32), p[:, 1:2].astype(np.float32), cv2.INTER_LINEAR)
+        return float(np.median(g))
+
+    top = template.depth_mm * normal_b[2] / np.linalg.norm(normal_b)
+    coarse = np.arange(max(offset_mm - window_mm, 0.5), min(offset_mm + window_mm, top) + 1e-9, 0.5)
+    if len(coarse) == 0:
+        return None
+    scores = [score(float(c)) for c in coarse]
+    best_c = float(coarse[int(np.argmax(scores))])
+    if not np.isfinite(max(scores)):
+        return None
+    fine = np.arange(best_c - 0.4, best_c + 0.41, 0.1)
+    best_c = float(fine[int(np.argmax([score(float(c)) for c in fine]))])
+    p, nrm = visible(best_c, 360)
+    if len(p) < 30:
+        return None
+    offs = np.arange(-3.0, 3.0 + 1e-9, _STEP_PX)
+    S = p[:, None, :] + offs[None, :, None] * nrm[:, None, :]
+    prof = cv2.remap(grad, S[..., 0].astype(np.float32), S[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+    pts = _peaks(prof, offs, p, nrm, np.zeros(len(p)), 1.5)
+    if rim_conic is not None and len(pts):
+        pts = pts[np.abs(sampson_px(rim_conic, pts)) > 1.5]
+    if len(pts) < 20:
+        return None
+    return pts, best_c
