@@ -384,7 +384,7 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
         t, K, rim, lev, pose0, up, float(hs[int(np.argmin(costs))])
     )
     diagnostics = {"click_rms_px": sigma, "edges": False, "model": "table"}
-    held = None
+    held = cand = refined = None
     if up is not None:
         cand = _held_fit(t, K, rim, lev, pose, up, h)
         s2 = cand.sigma_px**2
@@ -393,31 +393,25 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
         if gain > _HELD_CHI2:
             held = cand
             diagnostics.update(model="held", click_rms_px=cand.sigma_px)
+    if refine and inputs.rgb is not None and cand is not None:
+        refined = _refine_held(inputs, cand, rim, lev, up)
+        if refined is not None and held is None:
+            # with the image's edges the two models meet hundreds of points: decide again, on the
+            # same points, counting each run of correlated edge points once
+            h2, rim_all, lev_all = refined
+            _, _, _, _, (c_px, c_prior) = _fit_circles(t, K, rim_all, lev_all, pose, up, h, corr=_EDGE_CORR_PTS)
+            s2 = h2.sigma_px**2
+            gain = ((c_px / s2 + c_prior) - h2.chi2_px / s2) / _EDGE_CORR_PTS
+            diagnostics["held_chi2_gain_edges"] = float(gain)
+            if gain > _HELD_CHI2:
+                held = cand
+                diagnostics.update(model="held", click_rms_px=cand.sigma_px)
     if held is not None:
-        if refine and inputs.rgb is not None:
-            from server.pipeline.bowl_rim import level_curve_edge_points
-
-            rim_e = _rim_edges_near(inputs, held.pose)
-            c_rim = projected_conic(K, held.pose.circle_centre(t.depth_mm), held.pose.axis, t.rim_radius_mm)
-            found = level_curve_edge_points(
-                inputs.rgb, K, held.pose, t, held.normal_b, held.offset_mm, 3.0, c_rim, inputs.food_mask
+        if refined is not None:
+            held = refined[0]
+            diagnostics.update(
+                edges=True, rim_edge_points=len(refined[1]) - len(rim), level_edge_points=len(refined[2]) - len(lev)
             )
-            lev_e = found[0] if found is not None else np.zeros((0, 2))
-            if rim_e is not None:
-                h2 = _fit_held(
-                    t,
-                    K,
-                    np.vstack([rim, rim_e]),
-                    np.vstack([lev, lev_e]),
-                    held.pose,
-                    up,
-                    held.level_mm,
-                    corr=_EDGE_CORR_PTS,
-                )
-                c_rim = projected_conic(K, h2.pose.circle_centre(t.depth_mm), h2.pose.axis, t.rim_radius_mm)
-                if float(np.sqrt(np.mean(sampson_px(c_rim, rim) ** 2))) < 3.0 * max(held.sigma_px, 1.0):
-                    held = h2
-                    diagnostics.update(edges=True, rim_edge_points=len(rim_e), level_edge_points=len(lev_e))
         return _held_result(inputs, held, diagnostics)
     if refine and inputs.rgb is not None:
         found = _edges_near(inputs, pose, h)
@@ -447,6 +441,32 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
         diagnostics=diagnostics,
         warnings=_click_warnings(inputs, sigma),
     )
+
+
+def _refine_held(inputs: FillInputs, held: _Held, rim: np.ndarray, lev: np.ndarray, up: np.ndarray):
+    """The held fit repeated with the rim's and the level curve's edges found in the rgb near
+    where the clicks put them; (fit, rim points, level points) or None when the rim's edge is
+    not found or the clicks disagree with the result (beyond three times their own scatter)."""
+    from server.pipeline.bowl_rim import level_curve_edge_points
+
+    t, K = inputs.template, inputs.rgb_intrinsics
+    rim_e = _rim_edges_near(inputs, held.pose)
+    if rim_e is None:
+        return None
+    c_rim = projected_conic(K, held.pose.circle_centre(t.depth_mm), held.pose.axis, t.rim_radius_mm)
+    found = level_curve_edge_points(
+        inputs.rgb, K, held.pose, t, held.normal_b, held.offset_mm, 3.0, c_rim, inputs.food_mask
+    )
+    lev_all = np.vstack([lev, found[0]]) if found is not None else lev
+    rim_all = np.vstack([rim, rim_e])
+    try:
+        h2 = _fit_held(t, K, rim_all, lev_all, held.pose, up, held.level_mm, corr=_EDGE_CORR_PTS)
+    except (np.linalg.LinAlgError, ValueError, DegenerateGeometry):
+        return None
+    c_rim = projected_conic(K, h2.pose.circle_centre(t.depth_mm), h2.pose.axis, t.rim_radius_mm)
+    if float(np.sqrt(np.mean(sampson_px(c_rim, rim) ** 2))) >= 3.0 * max(held.sigma_px, 1.0):
+        return None
+    return h2, rim_all, lev_all
 
 
 def _click_warnings(inputs: FillInputs, sigma: float) -> tuple[str, ...]:

@@ -216,3 +216,29 @@ def test_a_simulated_held_capture_end_to_end():
     # noiseless clicks: left are gravity's noise (0.2 degrees tilts the level ~0.2 mm across the
     # bowl) and the rim edges' sub-pixel bias: 2 %
     assert res.fill_volume_ml == pytest.approx(bc.truth["fill_volume_ml"], rel=0.02)
+
+
+@pytest.mark.parametrize("seed, hand", [(2, 15.0), (4, 8.0)])
+def test_a_simulated_held_rgbd_capture(seed, hand):
+    """A held bowl with ARCore-like depth: recognised as held (the table lies far below it),
+    placed by its rim in the rgb, the level normal to gravity from its curve against the wall."""
+    bc = bowl_capture(np.random.default_rng(seed), _frustum_bowl(), "soup", 0.45, 12.0, hand_tilt_deg=hand)
+    cap = bc.capture
+    ci = cap.to_inputs()
+    res = measure_fill(
+        FillInputs(
+            T,
+            cap.rgb_intrinsics,
+            rgb=cap.rgb,
+            depth_m=ci.depth_m,
+            depth_intrinsics=cap.depth_intrinsics,
+            confidence=ci.confidence,
+            gravity=tuple(cap.metadata.gravity),
+            food_mask=bc.food_mask,
+            kind="liquid",
+        )
+    )
+    assert res.method == "depth" and res.diagnostics["model"] == "held"
+    # the issue's target (3 %) on one capture; how often the rim or the curve is missed is the bench's
+    assert res.fill_volume_ml == pytest.approx(bc.truth["fill_volume_ml"], rel=0.03)
+    assert res.diagnostics["axis_from_gravity_deg"] == pytest.approx(hand, abs=1.0)
