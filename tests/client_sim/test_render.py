@@ -8,7 +8,7 @@ import pytest
 
 from client_sim import materials as M
 from client_sim.generate import arcore_band_intrinsics, capture_from_scene, make_capture
-from client_sim.geometry import Disc, Scene
+from client_sim.geometry import ClippedLevel, Disc, Moved, Scene
 from client_sim.render import cast, look_pose
 from client_sim.scene import SimScene, cap_primitive, spherical_cap_volume
 from core.camera import Intrinsics
@@ -119,3 +119,20 @@ def test_make_capture_is_deterministic_and_fast_enough_to_run():
     for name in a.files:
         assert a.files[name][1] == b.files[name][1], name
     assert a.truth == b.truth
+
+
+def test_moved_primitive_and_clipped_level():
+    # a disc of radius 0.1 at z = 0, turned 90 degrees about x (its normal along -y) and moved to y = 1
+    R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    m = Moved(inner=Disc(obj=3, material=1, r_out=0.1), R=R, t=np.array([0.0, 1.0, 0.0]))
+    o = np.zeros(3)
+    d = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.2], [0.05, 2.0, 0.0]])  # the last at half speed: t halves
+    np.testing.assert_allclose(m.intersect(o, d), [1.0, np.inf, 0.5])
+    np.testing.assert_allclose(np.abs(m.normal(np.array([[0.0, 1.0, 0.0]]))), [[0.0, 1.0, 0.0]], atol=1e-12)
+    assert m.obj == 3 and m.material == 1
+    lo, hi = m.bounds()
+    assert lo[1] == pytest.approx(1.0) and hi[2] == pytest.approx(0.1)
+    # a level at z = -1 kept only where x > 0
+    lev = ClippedLevel(z=-1.0, inside=lambda p: p[:, 0] > 0)
+    t = lev.intersect(o, np.array([[0.5, 0.0, -1.0], [-0.5, 0.0, -1.0]]))
+    np.testing.assert_allclose(t, [1.0, np.inf])
