@@ -16,7 +16,7 @@ import numpy as np
 
 from core.food_classes import FOOD_FORMS
 from server.pipeline.bowl_fill import FillInputs, FillResult, measure_fill
-from server.pipeline.bowl_rim import visible_circle_points
+from server.pipeline.bowl_rim import visible_circle_points, visible_curve_points
 from server.pipeline.inputs import CaptureInputs
 from server.pipeline.items import FoundItems
 from server.pipeline.uncertainty import ItemVolume
@@ -104,8 +104,21 @@ def bowl_volumes(inputs: CaptureInputs, found: FoundItems, params: BowlParams = 
         "kind": fill.kind,
     }
     levels = []
+    # a held bowl's levels are where a level liquid of each volume would meet its tilted wall
+    held = fill.diagnostics.get("model") == "held" and inputs.gravity is not None
+    if held:
+        g = np.asarray(inputs.gravity, dtype=np.float64)
+        n_b = fill.pose.basis().T @ (-g / np.linalg.norm(g))
     for level in template.volume_levels(params.level_step_ml):
-        _, pts, _ = visible_circle_points(inputs.rgb_intrinsics, fill.pose, template, level["height_mm"])
+        if held:
+            c = template.plane_offset_for_volume(n_b, level["volume_ml"])
+            if c is None:
+                continue
+            pts, _ = visible_curve_points(
+                inputs.rgb_intrinsics, fill.pose, template, template.level_curve_mm(n_b, c, 360)
+            )
+        else:
+            _, pts, _ = visible_circle_points(inputs.rgb_intrinsics, fill.pose, template, level["height_mm"])
         if len(pts):
             levels.append((float(level["volume_ml"]), pts))
     return BowlOutcome(volumes=volumes, bowl=bowl, fill=fill, levels=tuple(levels))

@@ -16,6 +16,7 @@ every volume here is an exact sum of frustums; a smooth profile is passed as a d
       .height_mm_for(volume_ml)              its inverse (vectorised, exact per frustum)
       .volume_below_plane_ml(normal, offset)  fill volume under a tilted level (a hand-held bowl)
       .level_curve_mm(normal, offset)        where that level meets the interior surface
+      .plane_offset_for_volume(normal, v)    the tilted level that holds a volume (its inverse)
       .radius_mm_at(height_mm)               the level's circle
       .wall_height_mm(radius_mm)             interior surface height over a radius
       .levels(step_mm) / .volume_levels(step_ml)
@@ -204,6 +205,21 @@ class BowlTemplate:
         z0 = offset_mm / n[2]  # the plane's height on the axis
         ring = _above_cosine(z0 - w, b) - _above_cosine(np.full_like(r, z0 - H), b)
         return float(np.trapezoid(r * ring, r) / MM3_PER_ML)
+
+    def plane_offset_for_volume(self, normal: np.ndarray, volume_ml: float) -> float | None:
+        """The offset c of the plane ``normal . p = c`` (bowl frame) below which the interior holds
+        ``volume_ml``; None when the bowl tilted so cannot hold it (the plane would pass above the
+        rim's lowest point). Bisection: the volume grows with c."""
+        n = np.asarray(normal, dtype=np.float64).reshape(3)
+        n = n / np.linalg.norm(n)
+        s = float(np.hypot(n[0], n[1]))
+        lo, hi = -s * self.rim_radius_mm, n[2] * self.depth_mm - s * self.rim_radius_mm  # empty .. brimful
+        if volume_ml > self.volume_below_plane_ml(n, hi) or volume_ml < 0:
+            return None
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.volume_below_plane_ml(n, mid, 500) < volume_ml else (lo, mid)
+        return 0.5 * (lo + hi)
 
     def level_curve_mm(self, normal: np.ndarray, offset_mm: float, n_azimuth: int = 180) -> np.ndarray:
         """(n_azimuth, 3) points (bowl frame, mm) where the plane ``normal . p = offset_mm`` meets

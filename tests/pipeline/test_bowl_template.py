@@ -149,3 +149,14 @@ def test_level_curve_lies_on_the_plane_and_the_wall():
     flat = t.level_curve_mm([0, 0, 1], 25.0, 36)  # upright: the level's circle
     np.testing.assert_allclose(flat[:, 2], 25.0, atol=1e-9)
     np.testing.assert_allclose(np.hypot(flat[:, 0], flat[:, 1]), t.radius_mm_at(25.0), atol=1e-9)
+
+
+def test_the_tilted_level_that_holds_a_volume():
+    t = BowlTemplate([0.0, 30.0, 65.0], [0.0, 0.0, 50.0])
+    a = math.radians(15.0)
+    n = np.array([math.sin(a), 0.0, math.cos(a)])
+    c = t.plane_offset_for_volume(n, 150.0)
+    # bisection to 1e-12 of the bracket; the volume inside it is summed on 500 radii (1e-5)
+    assert t.volume_below_plane_ml(n, c) == pytest.approx(150.0, rel=1e-4)
+    # brimful at this tilt the plane touches the rim's low side: more than that spills
+    assert t.plane_offset_for_volume(n, 0.99 * t.capacity_ml) is None
