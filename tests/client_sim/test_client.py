@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from contextlib import contextmanager
 
+import cv2
 import httpx
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from client_sim.client import multipart_body, post_capture
 from client_sim.generate import make_capture
 from server.app import create_app
 from server.auth import create_token
-from server.db.models import Capture
+from server.db.models import Capture, CaptureBlob, ResultArtefact
 from server.settings import Settings
 from tests.pg import pg_schema_url
 
@@ -134,6 +135,33 @@ def test_sim_run_registers_bowls_or_says_why_not(app_client, tmp_path):
     assert item["volume_ml"] == pytest.approx(row["truth"]["items"][0]["volume_ml"], rel=0.15)
     assert item["volume_ml"] == pytest.approx(result["bowl"]["fill_volume_ml"], abs=0.01)
     assert item["volume_kind"] == "liquid"
+    # The run stored the bowl's 50 mL levels; overlay.png draws them (white lines) on the photo.
+    capture_id = row["response"]["id"]
+    with app.state.session_factory() as session:
+        kinds = set(
+            session.scalars(
+                select(ResultArtefact.kind)
+                .join(Capture, Capture.current_result_id == ResultArtefact.result_id)
+                .where(Capture.id == capture_id)
+            )
+        )
+        rgb_sha = session.scalar(
+            select(CaptureBlob.sha256).where(CaptureBlob.capture_pk == capture_id, CaptureBlob.kind == "rgb")
+        )
+        levels_sha = session.scalar(
+            select(ResultArtefact.sha256)
+            .join(Capture, Capture.current_result_id == ResultArtefact.result_id)
+            .where(Capture.id == capture_id, ResultArtefact.kind == "overlay_levels")
+        )
+    assert {"item_labels", "overlay_levels"} <= kinds and "overlay" not in kinds  # drawn on request
+    png = tc.get(f"/v1/captures/{capture_id}/overlay.png", headers={"Authorization": f"Bearer {token}"})
+    assert png.status_code == 200
+    overlay = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_GRAYSCALE).astype(int)
+    photo = cv2.imdecode(np.frombuffer(app.state.blobs.get(rgb_sha), np.uint8), cv2.IMREAD_GRAYSCALE).astype(int)
+    points = np.concatenate([np.asarray(lv["points"]) for lv in json.loads(app.state.blobs.get(levels_sha))])
+    x, y = np.round(points).astype(int).T
+    on = (x >= 0) & (x < photo.shape[1]) & (y >= 0) & (y < photo.shape[0])
+    assert on.sum() > 50 and (overlay[y[on], x[on]] - photo[y[on], x[on]]).mean() > 20  # white lines drawn
 
 
 def test_client_error_is_not_retried(app_client):
