@@ -98,10 +98,13 @@ class IntrinsicsIn(_Strict):
             raise ValueError(
                 f"{what}.intrinsics fy/fx is {self.fy / self.fx:.3g}: camera pixels are near square (0.5 to 2)"
             )
-        if not (0.0 <= self.cx <= width and 0.0 <= self.cy <= height):
+        # A window read out of a larger sensor (a region of interest) keeps the full frame's
+        # principal point, which may lie outside the window: within one image size of it.
+        if not (-width <= self.cx <= 2 * width and -height <= self.cy <= 2 * height):
             raise ValueError(
-                f"{what}.intrinsics principal point ({self.cx:g}, {self.cy:g}) lies outside the {width}x{height} "
-                "image: cx, cy are pixels of this image (near its centre)"
+                f"{what}.intrinsics principal point ({self.cx:g}, {self.cy:g}) lies far outside the {width}x{height} "
+                "image: cx, cy are pixels of this image (near its centre, or within one image size of it for a "
+                "window cropped from a larger frame)"
             )
 
 

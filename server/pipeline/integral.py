@@ -12,12 +12,20 @@ depends on the item's edge profile:
   edge position within the pixel. The edge band is as wide as the sensor's smoothing reaches,
   which spreads a wall's gap, and takes in plate seen inside the outline (between slices or
   sticks that one mask joins): the walls that face it occlude plate, not food;
-- rounded: the gap behind the occluding contour is mostly food (for a circular edge profile two
-  thirds of the gap under the line of sight, at any tilt), so that share is kept, and only on
-  triangles at the item's outline: a triangle wholly inside is seen surface (a slope falling
-  away from the camera spans more than its rays' footprint at its top, yet hides nothing). The
-  outline is where the heights meet the plate's, not the mask's edge, which a segmenter places
-  to a pixel or two;
+- rounded (every other class): the gap behind the occluding contour is mostly food (for a
+  circular edge profile two thirds of the gap under the line of sight), so that share is kept;
+- unknown (no label): how much of the gap is food depends on how the surface continues below
+  the occluding contour, which the depth shows from above it. The seen profile just inside
+  the contour is continued as the circle through it, tangent to the line of sight at the
+  contour, turning vertical at some height c with a vertical wall
+  below, or meeting the plate first (rounded_gap_share): a rounded edge (an arc down to the
+  plate) holds about two thirds of the gap, a cap's steeper edge more, a wall (a flat top
+  up to its edge, or a rounded corner at its top) almost none; per contour pixel
+  (edge_gap_share).
+For rounded and unknown edges only triangles at the item's outline get a share: a triangle wholly inside
+  is seen surface (a slope falling away from the camera spans more than its rays' footprint at
+  its top, yet hides nothing). The outline is where the heights meet the plate's, not the
+  mask's edge, which a segmenter places to a pixel or two;
 - spheres (a heap of chickpeas): the envelope ends at the pieces' outline and the share is
   geometric, sphere_gap_fill.
 """
@@ -36,7 +44,8 @@ from server.pipeline.support import Plane, Support
 
 @dataclass(frozen=True)
 class IntegralParams:
-    """walled, spheres : the classes with those edge profiles (every other class is rounded);
+    """walled, spheres : the classes with those edge profiles (every other class is rounded;
+        an item without a label has its profile read from its depth, edge_gap_share);
     rounded_gap_fill : share of the occluded gap behind a rounded edge that is food: for a
         circular edge profile seen at angle t from the vertical, the gap under the line of sight
         is (1/2) R^2 sin^3 t / cos t and the food in it tends to 2/3 of that as t -> 0."""
@@ -50,13 +59,17 @@ class IntegralParams:
 class Integral:
     """volume_px_m3, area_px_m2 : (h, w) each pixel's share of the triangles' volume and
     plane-frame area; volume_m3 : the item's (weighted by its ownership of each pixel);
-    footprint_m2 : its plane-frame area; edge : (h, w) bool, the pixels of its edge band."""
+    footprint_m2 : its plane-frame area; edge : (h, w) bool, the pixels of its edge band;
+    gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
+    food (volume-weighted mean share)."""
 
     volume_px_m3: np.ndarray
     area_px_m2: np.ndarray
     volume_m3: float
     footprint_m2: float
     edge: np.ndarray
+    gap_m3: float = 0.0
+    gap_share_mean: float = 0.0
 
 
 def sphere_gap_fill(view_rad: float) -> float:
@@ -69,6 +82,124 @@ def sphere_gap_fill(view_rad: float) -> float:
     t = float(np.clip(view_rad, 1e-6, 1.5))
     gap = 0.5 * (1.0 + np.sin(t)) ** 2 * np.tan(t)
     return float(((1.0 - np.cos(t)) + 0.5 * (t - np.sin(t) * np.cos(t))) / gap)
+
+
+def rounded_gap_share(view_rad: np.ndarray | float, arc_share: np.ndarray | float) -> np.ndarray:
+    """Share of the occluded gap behind an edge that is food, for an edge profile that is a
+    circular arc of radius r tangent to the line of sight at the contour (at height h above the
+    plate); t is the line of sight's angle from the plane's normal, arc_share = r sin t / h >= 0.
+
+    In the section through the edge the gap is the triangle under the line of sight,
+    h^2 tan t / 2. Below the contour the arc turns vertical at height c = h - r sin t and a
+    vertical wall goes on down to the plate (arc_share <= 1), or the arc meets the plate first,
+    at phi0 with sin phi0 = -c / r (arc_share > 1, an edge steeper than a quarter circle: a
+    cap's); the food in the gap is the column under the arc beyond the contour,
+    c r (cos phi0 - cos t) + r^2 ((t - phi0) / 2 - (sin 2t - sin 2 phi0) / 4). A wall with a
+    corner of radius r gives about arc_share, an arc down to the plate (arc_share 1) 2/3 as
+    t -> 0, and a straight edge along the line of sight (arc_share -> inf) 1."""
+    t = np.clip(np.asarray(view_rad, dtype=np.float64), 1e-4, 1.4)
+    x = np.clip(np.asarray(arc_share, dtype=np.float64), 0.0, 1e6)
+    st = np.sin(t)
+    # per unit contour height: r = x / sin t, c = 1 - x
+    r = x / st
+    c = 1.0 - x
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi0 = np.arcsin(np.clip(np.where(r > 0, -c / np.where(r > 0, r, 1.0), 0.0), 0.0, 1.0))
+    food = c * r * (np.cos(phi0) - np.cos(t)) + r**2 * ((t - phi0) / 2.0 - (np.sin(2.0 * t) - np.sin(2.0 * phi0)) / 4.0)
+    return np.clip(food / (0.5 * np.tan(t)), 0.0, 1.0)
+
+
+def edge_gap_share(
+    z_m: np.ndarray, points_ab: np.ndarray, rays: np.ndarray, plane: Plane, inside: np.ndarray
+) -> np.ndarray:
+    """(h, w) share of the occluded gap that is food behind the nearest contour pixel of
+    `inside`, read from the depth (rounded_gap_share).
+
+    z_m : (h, w) heights above the reference, metres (NaN = unknown); points_ab : (h, w, 2) the
+    surface points in the plane's frame (metres); rays : (h, w, 3) camera rays; inside : (h, w)
+    bool, the item's pixels above the plate. At each contour pixel p (inside, with a neighbour
+    outside) the seen profile is p and the two pixels inward of it along the outline's normal,
+    in the section through them (horizontal run outward, height). A profile that curves down
+    toward the edge is the circle through the three; it meets the line of sight (angle t from
+    the normal) tangentially at height h = z_c + r sin t, and continues as in
+    rounded_gap_share (arc_share r sin t / h; h <= 0: the arc reaches the plate in sight, so
+    what the triangles hide there is food). A profile that is straight, curves up toward the
+    edge, or whose circle would still be in sight of the next pixel outward ends at a corner:
+    a wall below it (share 0). Pixels whose profile cannot be read (no two inward neighbours
+    with heights, an edge facing the camera) keep 2/3, the share of an arc down to the plate."""
+    h, w = inside.shape
+    share = np.full((h, w), 2.0 / 3.0)
+    if not inside.any() or inside.all():
+        return share
+    contour = inside & ~ndimage.binary_erosion(inside, structure=np.ones((3, 3), bool), border_value=1)
+    sm = ndimage.gaussian_filter(inside.astype(np.float64), 1.5)
+    gy, gx = np.gradient(sm)
+    ys, xs = np.nonzero(contour)
+    norm = np.hypot(gy[ys, xs], gx[ys, xs])
+    good = norm > 1e-9
+    # the 8-neighbour step nearest the inward normal
+    sy = np.rint(np.where(good, gy[ys, xs] / np.where(good, norm, 1.0), 0.0)).astype(int)
+    sx = np.rint(np.where(good, gx[ys, xs] / np.where(good, norm, 1.0), 0.0)).astype(int)
+    good &= (sy != 0) | (sx != 0)
+    pts = []
+    for k in range(3):
+        qy, qx = np.clip(ys + k * sy, 0, h - 1), np.clip(xs + k * sx, 0, w - 1)
+        good &= inside[qy, qx] & np.isfinite(z_m[qy, qx])
+        pts.append((points_ab[qy, qx], z_m[qy, qx]))
+    run = pts[0][0] - pts[2][0]
+    dist = np.hypot(run[:, 0], run[:, 1])
+    good &= np.isfinite(dist) & (dist > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = run / dist[:, None]
+        s = [np.sum((ab - pts[0][0]) * u, axis=1) for ab, _ in pts]  # outward run from p (<= 0)
+        z = [zz for _, zz in pts]
+        _, e1, e2 = plane.basis()
+        r_ = rays[ys, xs]
+        tan_t = ((r_ @ e1) * u[:, 0] + (r_ @ e2) * u[:, 1]) / -(r_ @ plane.normal)
+    good &= np.isfinite(tan_t) & (tan_t > 1e-3)
+    # convex toward the edge: the middle point lies above the chord of the outer two
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chord = z[0] + (z[2] - z[0]) * (s[1] - s[0]) / (s[2] - s[0])
+        bend = z[1] - chord
+        # the circle through the three points (s_i, z_i): its centre solves two linear equations
+        a11, a12 = 2 * (s[1] - s[0]), 2 * (z[1] - z[0])
+        a21, a22 = 2 * (s[2] - s[0]), 2 * (z[2] - z[0])
+        b1 = s[1] ** 2 - s[0] ** 2 + z[1] ** 2 - z[0] ** 2
+        b2 = s[2] ** 2 - s[0] ** 2 + z[2] ** 2 - z[0] ** 2
+        det = a11 * a22 - a12 * a21
+        sc = (b1 * a22 - a12 * b2) / det
+        zc = (a11 * b2 - a21 * b1) / det
+        r = np.hypot(s[0] - sc, z[0] - zc)
+        t = np.arctan(np.where(good, tan_t, 1e-3))
+        h_c = zc + r * np.sin(t)
+        x = r * np.sin(t) / h_c
+        # where the arc leaves sight: tangent to the line of sight at h_c, or at the plate
+        h_end = np.maximum(h_c, 0.0)
+        s_end = np.where(h_c > 0, sc + r * np.cos(t), sc + np.sqrt(np.maximum(r**2 - zc**2, 0.0)))
+        # the outer neighbour's ray at that height: the arc must end inward of it, or that
+        # pixel would see the arc, not what lies beyond
+        oy, ox = np.clip(ys - sy, 0, h - 1), np.clip(xs - sx, 0, w - 1)
+        z_o = np.nan_to_num(z_m[oy, ox], nan=0.0)
+        s_o = np.sum((points_ab[oy, ox] - pts[0][0]) * u, axis=1) - (h_end - z_o) * tan_t
+    # an arc that would stay in sight past the outer neighbour's ray is not the edge's: the
+    # profile breaks at a corner first
+    convex = good & (bend > 0) & np.isfinite(x) & (s_end <= s_o)
+    val = np.where(convex, np.where(h_c > 0, rounded_gap_share(t, np.where(convex, x, 1.0)), 1.0), 0.0)
+    share_c = np.where(good, val, 2.0 / 3.0)
+    grid = np.zeros((h, w))
+    grid[ys, xs] = share_c
+    _, (iy, ix) = ndimage.distance_transform_edt(~contour, return_indices=True)
+    return grid[iy, ix]
+
+
+def plane_points(z_pos_m: np.ndarray, rays: np.ndarray, plane: Plane) -> np.ndarray:
+    """(h, w, 2) in-plane coordinates (metres) of the points at heights z_pos_m (h, w) above
+    `plane` on the camera rays (h, w, 3)."""
+    origin, e1, e2 = plane.basis()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (z_pos_m - plane.offset_m) / (rays @ plane.normal)
+    X = rays * t[..., None]
+    return np.stack([(X - origin) @ e1, (X - origin) @ e2], axis=-1)
 
 
 def _tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -85,7 +216,8 @@ def pixel_volumes(
     gap_fill: float = 0.0,
     inside: np.ndarray | None = None,
     reach_px: int = 2,
-) -> tuple[np.ndarray, np.ndarray]:
+    gap_share: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Volume under the height field, shared out to the depth pixels (vertices).
 
     z_m : (h, w) heights to integrate, metres (NaN = unknown; triangles touching one are
@@ -96,19 +228,17 @@ def pixel_volumes(
         their rays' footprint on the plane get the excess, the occluded gap, scaled by gap_fill;
         see the module notes);
     inside : (h, w) bool or None, the item's own pixels: when given, the edge triangles are
-        instead those not wholly inside it and within reach_px of it (rounded items).
-    Returns (vol_m3 (h, w), footprint_m2 (h, w)): each triangle's volume and projected area
+        instead those not wholly inside it and within reach_px of it (rounded items);
+    gap_share : (h, w) or None, per pixel the share of the gap that is food (edge_gap_share),
+        in place of gap_fill: a triangle takes its highest vertex's.
+    Returns (vol_m3 (h, w), footprint_m2 (h, w), gap_m3 (h, w)): each triangle's volume,
+    projected area and whole occluded gap's volume (the part counted and the part not),
     split equally among its three vertices.
     """
-    n = plane.normal
     d = plane.offset_m
     origin, e1, e2 = plane.basis()
-    denom = rays @ n
     zp = z_m if z_pos_m is None else z_pos_m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (zp - d) / denom
-    X = rays * t[..., None]
-    ab = np.stack([(X - origin) @ e1, (X - origin) @ e2], axis=-1)
+    ab = plane_points(zp, rays, plane)
     X0 = plane.intersect_rays(rays, 0.0)
     ab0 = np.stack([(X0 - origin) @ e1, (X0 - origin) @ e2], axis=-1)
 
@@ -119,6 +249,7 @@ def pixel_volumes(
         near_in = ndimage.binary_dilation(inside, iterations=reach_px) if inside.any() else inside
     vol = np.zeros((h, w))
     area = np.zeros((h, w))
+    gap = np.zeros((h, w))
     corners = {
         "00": (slice(0, h - 1), slice(0, w - 1)),
         "01": (slice(0, h - 1), slice(1, w)),
@@ -138,18 +269,27 @@ def pixel_volumes(
             edge = (near_in[sl[0]] | near_in[sl[1]] | near_in[sl[2]]) & (n_in < 3)
         # The rays' footprint on a plane at the triangle's highest vertex: central
         # projection onto parallel planes scales areas by the square of their distance.
-        zt = np.maximum(np.maximum(zp[sl[0]], zp[sl[1]]), zp[sl[2]])
+        zs = np.stack([zp[s] for s in sl])
+        zt = np.max(zs, axis=0)
         A0 = A0 * np.clip((d - zt) / d, 0.0, 1.0) ** 2
-        A = np.where(edge & (A > A0), A0 + gap_fill * (A - A0), A)
+        fill = gap_fill
+        if gap_share is not None:
+            top = np.argmax(np.nan_to_num(zs, nan=-np.inf), axis=0)
+            fill = np.choose(top, [gap_share[s] for s in sl])
+        hidden = edge & (A > A0)
         zm = (z_m[sl[0]] + z_m[sl[1]] + z_m[sl[2]]) / 3.0
+        g = np.where(hidden, (A - A0) * zm, 0.0)
+        A = np.where(hidden, A0 + fill * (A - A0), A)
         v = A * zm
         ok = np.isfinite(v)
         v = np.where(ok, v, 0.0)
         a = np.where(ok, A, 0.0)
+        g = np.where(ok, g, 0.0)
         for s in sl:
             vol[s] += v / 3.0
             area[s] += a / 3.0
-    return vol, area
+            gap[s] += g / 3.0
+    return vol, area, gap
 
 
 def integrate(
@@ -185,7 +325,11 @@ def integrate(
             )
     else:
         above = item_px & np.isfinite(height) & (height >= band)
-    vol_px, area_px = pixel_volumes(
+    share = None
+    if label is None:
+        ab = plane_points(field.surface_m, support.rays, field.plane)
+        share = edge_gap_share(height, ab, support.rays, field.plane, above)
+    vol_px, area_px, gap_px = pixel_volumes(
         height,
         support.rays,
         field.plane,
@@ -194,11 +338,16 @@ def integrate(
         gap_fill=gap_fill,
         inside=above,
         reach_px=reach,
+        gap_share=share,
     )
+    gap = float((field.own * gap_px).sum())
+    counted = gap_fill * gap if share is None else float((field.own * gap_px * share).sum())
     return Integral(
         volume_px_m3=vol_px,
         area_px_m2=area_px,
         volume_m3=float((field.own * vol_px).sum()),
         footprint_m2=float((np.clip(frac, 0, 1) * area_px).sum()),
         edge=boundary,
+        gap_m3=gap,
+        gap_share_mean=counted / gap if gap > 0 else 0.0,
     )

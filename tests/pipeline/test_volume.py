@@ -65,13 +65,54 @@ def test_sphere_gap_fill_is_the_envelope_share_of_the_gap(deg):
 
 @pytest.mark.parametrize("tilt,dist", [(0.0, 0.35), (20.0, 0.45), (30.0, 0.4)])
 def test_box_vertical_walls_at_tilt(tilt, dist):
-    # Depth block-averaged over 4x4 sub-rays per pixel, as ARCore's is. Without the walled-edge
-    # cap the occluded gap behind the box is counted (+10 to +15 % here); with it the
-    # plane-frame integral stays within 5 % (the rest is the blurred edge strip of 3 mm pixels).
+    # Depth block-averaged over 4x4 sub-rays per pixel, as ARCore's is. With the walled-edge
+    # cap the plane-frame integral stays within 5 % (the rest is the blurred edge strip of 3 mm
+    # pixels).
     err, _ = _rel_err(BOX, "brownie", Pose(tilt_deg=tilt, distance_m=dist), depth_ss=4)
     assert abs(err) < 0.05
+    # Without a label the profile is read from the depth; a pixel that mixes the top and the
+    # plate makes the wall look rounded, so some of the gap is counted: one-sided, above.
     plain, _ = _rel_err(BOX, None, Pose(tilt_deg=tilt, distance_m=dist), depth_ss=4)
-    assert plain > err + 0.04
+    assert plain > err - 0.01
+
+
+@pytest.mark.parametrize("tilt", [0.0, 15.0, 30.0])
+@pytest.mark.parametrize("solid", [BOX, CYL], ids=["box", "cylinder"])
+def test_without_a_label_a_wall_is_read_from_the_depth(solid, tilt):
+    # Exact depth at 3.2 mm pixels, no label: the top stays flat up to the edge, so the gap
+    # behind the wall is not food. Counting two thirds of it, the rounded share, reads +5 to
+    # +24 % here; what is left is the edge strip's sampling of 3 mm pixels: 4 %.
+    err, _ = _rel_err(solid, None, Pose(tilt_deg=tilt, distance_m=0.4))
+    assert abs(err) < 0.04
+
+
+@pytest.mark.parametrize("tilt", [0.0, 15.0, 30.0])
+def test_without_a_label_a_rounded_edge_is_read_from_the_depth(tilt):
+    # The steep cap (it meets the plate at 64 degrees) without a label: its profile curves
+    # down to the plate, so the gap behind it is mostly food, more than the rounded class's
+    # 2/3 at 30 degrees (-2 % there, see test_spherical_cap): within 1.5 %.
+    err, _ = _rel_err(CAP, None, Pose(tilt_deg=tilt, distance_m=0.4))
+    assert abs(err) < 0.015
+
+
+@pytest.mark.parametrize("deg", [5.0, 15.0, 30.0])
+def test_rounded_gap_share_is_the_arc_share_of_the_gap(deg):
+    # A section of the profile model (arc of radius r tangent to the line of sight at the
+    # contour, then a vertical wall or the plate) sampled on a fine grid: the share of the
+    # region under the line of sight that lies under the profile is the closed form's.
+    from server.pipeline.integral import rounded_gap_share
+
+    t = np.radians(deg)
+    for x in (0.2, 1.0, 3.0):
+        h, r = 1.0, x / np.sin(t)  # contour height 1; the arc's centre at (0, h - r sin t - 0)
+        c = h - r * np.sin(t)
+        u_p = r * np.cos(t)  # the contour's run from the arc's centre
+        u, z = np.meshgrid(np.linspace(u_p, u_p + h * np.tan(t), 2000), np.linspace(0.0, h, 2000))
+        under_los = z <= h - (u - u_p) / np.tan(t)
+        arc = np.where(u <= r, c + np.sqrt(np.clip(r**2 - u**2, 0.0, None)), -np.inf)
+        food = under_los & (z <= arc)
+        assert rounded_gap_share(t, x) == pytest.approx(food.sum() / under_los.sum(), abs=0.01)
+    assert rounded_gap_share(t, 0.0) == pytest.approx(0.0, abs=1e-9)  # a sharp wall: none
 
 
 def test_cylinder_at_known_tilt_and_distance_with_block_averaged_depth():
