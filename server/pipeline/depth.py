@@ -31,6 +31,7 @@ import numpy as np
 from core.camera import Intrinsics
 from core.errors import InvalidInput
 from core.robust import MAD_TO_SIGMA
+from server.pipeline.align import area_fractions
 from server.pipeline.inputs import CaptureInputs
 from server.pipeline.stereo import StereoDepth, StereoParams, depth_from_stereo
 
@@ -67,8 +68,13 @@ class DepthMap:
     stereo: StereoDepth | None = None
 
 
-def depth_source(inputs: CaptureInputs, stereo_params: StereoParams = StereoParams()) -> DepthMap | None:
-    """The capture's depth map: the depth part, else triangulated from the stereo pair."""
+def depth_source(
+    inputs: CaptureInputs, stereo_params: StereoParams = StereoParams(), masks: list[np.ndarray] | None = None
+) -> DepthMap | None:
+    """The capture's depth map: the depth part, else triangulated from the stereo pair.
+
+    masks : the items' (H, W) bool masks at rgb resolution; a stereo pair is matched near
+    their outlines with windows on one side of each (stereo_edges)."""
     if inputs.depth_m is not None:
         di = inputs.depth_intrinsics
         if di is None:
@@ -81,7 +87,12 @@ def depth_source(inputs: CaptureInputs, stereo_params: StereoParams = StereoPara
             raise InvalidInput(f"depth map is {z.shape[1]}x{z.shape[0]} but its intrinsics say {di.width}x{di.height}")
         return DepthMap(depth_m=z, intrinsics=di, confidence=inputs.confidence, step_m=inputs.depth_step_m)
     if inputs.stereo is not None:
-        st = depth_from_stereo(inputs.stereo, stereo_params)
+        regions = None
+        if masks and stereo_params.match_at_outlines:
+            si = inputs.stereo.intrinsics
+            fr = np.stack([area_fractions(m, si, inputs.rgb_intrinsics) for m in masks])
+            regions = np.where(fr.max(0) >= 0.5, np.argmax(fr, axis=0) + 1, 0)
+        st = depth_from_stereo(inputs.stereo, stereo_params, regions=regions)
         return DepthMap(depth_m=st.depth_m, intrinsics=st.intrinsics, step_m=0.0, stereo=st)
     return None
 

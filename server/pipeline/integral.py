@@ -61,7 +61,8 @@ class Integral:
     plane-frame area; volume_m3 : the item's (weighted by its ownership of each pixel);
     footprint_m2 : its plane-frame area; edge : (h, w) bool, the pixels of its edge band;
     gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
-    food (volume-weighted mean share)."""
+    food (volume-weighted mean share); profile_read : the share was read from the depth (no
+    label), not given by the class."""
 
     volume_px_m3: np.ndarray
     area_px_m2: np.ndarray
@@ -70,6 +71,7 @@ class Integral:
     edge: np.ndarray
     gap_m3: float = 0.0
     gap_share_mean: float = 0.0
+    profile_read: bool = False
 
 
 def sphere_gap_fill(view_rad: float) -> float:
@@ -350,4 +352,5 @@ def integrate(
         edge=boundary,
         gap_m3=gap,
         gap_share_mean=counted / gap if gap > 0 else 0.0,
+        profile_read=share is not None,
     )

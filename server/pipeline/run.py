@@ -117,10 +117,10 @@ def run_pipeline(
     timer = _Timer()
     with timer("segment"):
         found = found if found is not None else find_items(inputs, segmenter)
-    with timer("depth"):
-        depth = depth_source(inputs, params.stereo)
-    rgb_i = inputs.rgb_intrinsics
     masks = [item.mask for item in found.items]
+    with timer("depth"):
+        depth = depth_source(inputs, params.stereo, masks)
+    rgb_i = inputs.rgb_intrinsics
     quality_warnings: list[str] = []
     bowl, levels, positions = None, (), None
     if inputs.reference.type == "bowl":

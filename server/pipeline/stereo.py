@@ -42,6 +42,7 @@ import numpy as np
 from core.camera import Intrinsics
 from core.errors import InvalidInput
 from server.pipeline.inputs import StereoPair
+from server.pipeline.stereo_edges import refine_at_outlines
 from server.pipeline.stereo_fill import FILLED, MATCHED, OCCLUSION, fill_foodcam, fill_holes
 from server.pipeline.stereo_subpixel import normalise, refine_disparity
 
@@ -68,6 +69,8 @@ class StereoParams:
     fill_occlusions : with fill="ours", give occluded pixels the background's depth.
     max_fill_spread_px : with fill="ours", fill a mismatch hole only when its rim's disparities
         spread (5-95 %) less than this.
+    match_at_outlines : given the items' regions, match the pixels near their outlines again
+        with windows on their own side (stereo_edges).
     scale_relative_sd : relative sd of the depth scale f B of a calibrated pair (a chessboard
         calibration fixes f and B to a few tenths of a percent: the printed square's size and
         the fit's own error); the plate check is weighed against it (plate_rim.with_known_scale);
@@ -83,6 +86,7 @@ class StereoParams:
     fill: Literal["ours", "foodcam", "none"] = "ours"
     fill_occlusions: bool = True
     max_fill_spread_px: float = 2.0
+    match_at_outlines: bool = True
     scale_relative_sd: float = 0.003
 
 
@@ -301,10 +305,13 @@ def disparity_sd(disp: np.ndarray, valid: np.ndarray, block: int = SD_BLOCK_PX) 
     return float(np.median(sds)) if sds else float("nan")
 
 
-def match(left: np.ndarray, right: np.ndarray, d_lo: int, d_hi: int, params: StereoParams):
+def match(
+    left: np.ndarray, right: np.ndarray, d_lo: int, d_hi: int, params: StereoParams, regions: np.ndarray | None = None
+):
     """Refined, left-right checked disparities of a rectified pair.
 
-    left, right : (H, W) uint8. Returns (disparity (H, W) float64 NaN = none, consistent
+    left, right : (H, W) uint8; regions : (H, W) int items' regions (0 = none) or None: near
+    their outlines the disparities are matched again on one side (stereo_edges). Returns (disparity (H, W) float64 NaN = none, consistent
     (H, W) bool, disparity_sd_px)."""
     Ln, Rn = normalise(left), normalise(right)
     L8, R8 = _to8(Ln), _to8(Rn)
@@ -322,10 +329,14 @@ def match(left: np.ndarray, right: np.ndarray, d_lo: int, d_hi: int, params: Ste
     cons = _lr_consistent(dl, dr, params.lr_tolerance_px)
     cons = _despeckle(dl, cons, params.speckle_px)
     sd = disparity_sd(dl, cons)
+    if regions is not None:
+        dl, cons = refine_at_outlines(left, right, np.where(cons, dl, 0.0), cons, regions)
     return np.where(cons, dl, np.nan), cons, sd
 
 
-def depth_from_stereo(pair: StereoPair, params: StereoParams = StereoParams()) -> StereoDepth:
+def depth_from_stereo(
+    pair: StereoPair, params: StereoParams = StereoParams(), regions: np.ndarray | None = None
+) -> StereoDepth:
     """Rectified pair -> StereoDepth (depth in metres along the optical axis, 0 = none, with the
     left camera's intrinsics, its coverage and its error). Raises InvalidInput for a pair that
     cannot be matched: sizes that differ or disagree with the intrinsics, no texture, or
@@ -335,7 +346,9 @@ def depth_from_stereo(pair: StereoPair, params: StereoParams = StereoParams()) -
     fb = K.fx * pair.baseline_m
     L8, R8 = _to8(normalise(left)), _to8(normalise(right))
     d_lo, d_hi = disparity_range(L8, R8, K, pair.baseline_m, params)
-    disp, cons, sd = match(left, right, d_lo, d_hi, params)
+    if regions is not None and regions.shape != left.shape:
+        raise InvalidInput(f"item regions are {regions.shape}, the stereo images {left.shape}")
+    disp, cons, sd = match(left, right, d_lo, d_hi, params, regions)
     if cons.mean() < MIN_MATCHED_SHARE:
         raise InvalidInput(
             f"the stereo pair matched at only {cons.mean():.1%} of its pixels: send a rectified pair (rows aligned) "

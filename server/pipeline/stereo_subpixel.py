@@ -45,13 +45,14 @@ def normalise(img: np.ndarray) -> np.ndarray:
 
 
 def refine_disparity(
-    left: np.ndarray, right: np.ndarray, disp: np.ndarray, valid: np.ndarray
+    left: np.ndarray, right: np.ndarray, disp: np.ndarray, valid: np.ndarray, iterations: int = ITERATIONS
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gauss-Newton sub-pixel refinement of a rectified pair's disparities.
 
     left, right : (H, W) uint8 or float, rectified (a scene point at disparity d sits at
     x in the left image and x - d in the right); disp : (H, W) float disparities (px), trusted
-    where valid : (H, W) bool. Returns (disparity (H, W) float64, standard error (H, W)
+    where valid : (H, W) bool (the windows hold valid pixels only); iterations : Gauss-Newton
+    steps. Returns (disparity (H, W) float64, standard error (H, W)
     float64 px, converged (H, W) bool). Pixels outside valid are returned unchanged with
     standard error inf; pixels whose steps did not settle are not converged.
     """
@@ -67,7 +68,7 @@ def refine_disparity(
     def wsum(a: np.ndarray) -> np.ndarray:
         return cv2.GaussianBlur(a, (0, 0), WINDOW_SD_PX)
 
-    for _ in range(ITERATIONS):
+    for _ in range(iterations):
         mapx = xs - d
         Rw = cv2.remap(Rn, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         Gw = cv2.remap(Gx, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)

@@ -13,6 +13,11 @@ volume_ml_sd combines, in quadrature:
 - the edge-position uncertainty of the boundary strip (a uniform error within a pixel);
 - the method's own error on noiseless depth (edge strips, the share of an occluded gap that is
   food, the reference under the item);
+- for an item without a label, whose edge profile is read from the depth, the share of the
+  occluded gap behind its edges that is food: the profile is read from three pixels at the
+  contour, finer than any sensor resolves (a stereo matcher's window, a phone's smoothing),
+  so the share is taken as unresolved between a wall's 0 and an edge along the line of
+  sight's 1 (uniform: sd 1/sqrt(12) of the gap);
 - the shape prior's;
 - and the depth scale's, 3 x its relative sd (the shared part: the totals add it linearly).
 """
@@ -52,6 +57,7 @@ class UncertaintyParams:
     probes: int = 12
     min_probes: int = 4
     method_relative_sd: float = 0.015
+    gap_share_sd: float = 1.0 / np.sqrt(12.0)
     stereo_window_px: float = 80.0
     stereo_common_share: float = 1.5
 
@@ -191,9 +197,11 @@ def item_volume(
         n_eff = max(n_own / params.stereo_window_px, 1.0)
         dz = st.depth_resolution_mm_at(z_item) * 1e-3 * np.sqrt(1.0 / n_eff + params.stereo_common_share**2)
         sd_stereo = fp_m2 * dz
+    sd_gap = params.gap_share_sd * integral.gap_m3 if integral.profile_read else 0.0
     sd_geom_m3 = float(
         np.sqrt(
             sd_noise**2
+            + sd_gap**2
             + sd_edge**2
             + (shaped.relative_sd * v_m3) ** 2
             + (params.method_relative_sd * v_m3) ** 2

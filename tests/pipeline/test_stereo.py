@@ -220,3 +220,36 @@ def test_a_known_scale_weighs_the_plate_check_by_inverse_variance():
     none = with_known_scale(DepthScale(relative_sd=0.01, warnings=("plate rim not found",)), 0.003)
     assert none.factor == 1.0 and none.relative_sd == 0.003 and none.warnings == ("plate rim not found",)
     assert with_known_scale(check, float("inf")) is check  # no prior: the check alone
+
+
+def test_disparities_at_an_outline_are_matched_on_their_own_side():
+    # A box at d = 20 px over columns 100-159 on a background at d = 10, both textured with
+    # blurred dots. Its right rim (columns 154-159) carries the background's disparity, as a
+    # window the background fills gives it (and a plate pixel beside it the box's): matched
+    # again with windows cut to each pixel's side of the mask, both take their own.
+    from server.pipeline.stereo_edges import refine_at_outlines
+
+    H, W = 80, 240
+    fg, bg = _dots((H, W), seed=3), _dots((H, W), seed=4)
+    x = np.arange(W)
+    box_cols = (x >= 100) & (x < 160)
+    left = np.where(box_cols[None, :], fg, bg)
+    fg_r, bg_r = _shifted(fg, 20.0), _shifted(bg, 10.0)
+    right = np.where(((x + 20 >= 100) & (x + 20 < 160))[None, :], fg_r, bg_r)
+    d_true = np.where(box_cols[None, :], 20.0, 10.0) * np.ones((H, 1))
+    regions = np.broadcast_to(box_cols[None, :], (H, W)).astype(int)
+    disp = d_true.copy()
+    disp[:, 154:160] = 10.0  # the box's rim read as background
+    disp[:, 160:163] = 20.0  # the background beside it read as the box
+    valid = np.ones((H, W), bool)
+    valid[:, 90:100] = False  # occluded in the right view
+    out, ok = refine_at_outlines(left, right, disp, valid, regions)
+    rows = slice(10, H - 10)
+    assert ok[rows, 150:165].all()
+    # 10 px wrong before; after, a few tenths at most: the images' local normalisation (over
+    # 5 px) still straddles the step, and the right view holds other pixels beside it
+    err = np.abs(out - d_true)[rows, 150:165]
+    assert err.mean(axis=0).max() < 0.3
+    assert np.median(err) < 0.1
+    # the occluded columns are not given the box's disparity
+    assert not np.any(ok[rows, 90:100] & (np.abs(out[rows, 90:100] - 20.0) < 1.0))

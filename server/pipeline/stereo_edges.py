@@ -1,0 +1,164 @@
+"""Disparities at the outlines of segmented items, matched on one side of the depth step.
+
+A matching window that straddles a depth step holds two disparities; where the far surface
+fills most of it (the plate around a small piece of food) the matcher gives the pixel the far
+surface's disparity, and beside a large near surface the reverse (foreground fattening). A
+window shifted or cut so that it lies wholly on the pixel's own side of the step is the
+classic remedy; the items' segmentation says which side each pixel is on, so near an outline
+each pixel's disparity is matched again with a Gauss-Newton window (stereo_subpixel) cut to
+the pixels of its own region, started from its own side's disparity:
+
+- the band is ``band_px`` either side of each outline;
+- a pixel in the band searches the whole disparities between the least and the largest
+  matched around it (both sides of the step), 2 beyond each, with a window cut to its own
+  side (_search), and is refined from the best with the window cut likewise;
+- it keeps the new disparity when the refinement converges; outside the items only pixels
+  that were matched are matched again (a hole there beside a raised item is an occlusion,
+  whose match the right view does not hold), and one that does not converge is left
+  unmatched, for the hole filling to decide; an item's pixel that does not converge keeps its
+  old state.
+
+The regions must be the left rectified image's: the masks of the colour camera mapped into
+it (a mask off by a pixel moves the step with it).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from server.pipeline.stereo_subpixel import normalise, refine_disparity
+
+BAND_PX = 6  # a step's wrong band is as wide as the occlusion beside it: a few pixels
+SEARCH_REACH_PX = 4  # the disparities searched are those found this far beyond the band
+MARGIN_PX = 16  # the normalisation's and window's reach around the band, for the crops
+ITERATIONS = 3  # as the matcher's own refinement: the search starts it within half a pixel
+WINDOW_PX = 7  # the search window, cut to the pixel's side: a few of the pattern's dots
+
+
+def refine_at_outlines(
+    left: np.ndarray,
+    right: np.ndarray,
+    disp: np.ndarray,
+    valid: np.ndarray,
+    regions: np.ndarray,
+    band_px: int = BAND_PX,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Disparities near the outlines of `regions` matched with windows on their own side.
+
+    left, right : (H, W) rectified images; disp : (H, W) float64 disparities (px), trusted
+    where valid : (H, W) bool; regions : (H, W) int, 0 = no item, k = item k (left rectified
+    frame). Returns (disp, valid), both new arrays."""
+    disp = np.asarray(disp, dtype=np.float64)
+    regions = np.asarray(regions)
+    if regions.shape != disp.shape:
+        raise ValueError(f"regions are {regions.shape}, disparities {disp.shape}")
+    out_d, out_v = disp.copy(), valid.copy()
+    items = regions > 0
+    if not items.any() or items.all():
+        return out_d, out_v
+    edge = np.zeros(regions.shape, bool)
+    edge[:, 1:] |= regions[:, 1:] != regions[:, :-1]
+    edge[:, :-1] |= regions[:, 1:] != regions[:, :-1]
+    edge[1:, :] |= regions[1:, :] != regions[:-1, :]
+    edge[:-1, :] |= regions[1:, :] != regions[:-1, :]
+    band = ndimage.binary_dilation(edge, iterations=band_px)
+    H, W = disp.shape
+    for k in np.unique(regions[band]):
+        side = regions == k
+        rim = band & side
+        core = side & ~band & valid & np.isfinite(disp)
+        if not core.any():
+            continue
+        ys, xs = np.nonzero(rim)
+        y0, y1 = max(ys.min() - MARGIN_PX, 0), min(ys.max() + MARGIN_PX + 1, H)
+        x0, x1 = max(xs.min() - MARGIN_PX, 0), min(xs.max() + MARGIN_PX + 1, W)
+        crop = (slice(y0, y1), slice(x0, x1))
+        c_core, c_rim, c_side = core[crop], rim[crop], side[crop]
+        if not c_core.any():
+            continue
+        cur = disp[crop]
+        ok = valid[crop] & np.isfinite(cur)
+        # the disparities around: both sides of the step, as far as a band's width beyond it
+        size = 2 * (band_px + SEARCH_REACH_PX) + 1
+        lo = ndimage.grey_erosion(np.where(ok, cur, np.inf), size=size)
+        hi = ndimage.grey_dilation(np.where(ok, cur, -np.inf), size=size)
+        start = _search(left[crop], right[y0:y1], x0, c_side, c_rim & np.isfinite(lo) & np.isfinite(hi), lo, hi)
+        start = np.where(c_rim, start, np.where(valid[crop], np.nan_to_num(cur), 0.0))
+        support = c_side & (c_rim | valid[crop])
+        # the right image's columns a window of this side reaches (the whole width: disparities shift it)
+        d_new, _, ok = refine_disparity(
+            left[y0:y1], right[y0:y1], _pad_cols(start, x0, W), _pad_cols(support, x0, W), iterations=ITERATIONS
+        )
+        d_new, ok = d_new[:, x0:x1], ok[:, x0:x1]
+        take = c_rim & ok
+        if k == 0:
+            # outside the items a hole stays a hole: beside a raised item it is an occlusion,
+            # whose match the right view does not hold
+            take &= valid[crop]
+        sub_d, sub_v = out_d[crop], out_v[crop]
+        sub_d[take] = d_new[take]
+        sub_v[take] = True
+        if k == 0:
+            sub_v[c_rim & ~ok] = False
+    return out_d, out_v
+
+
+def _search(
+    left: np.ndarray,
+    right_rows: np.ndarray,
+    x0: int,
+    side: np.ndarray,
+    rim: np.ndarray,
+    d_lo: np.ndarray,
+    d_hi: np.ndarray,
+) -> np.ndarray:
+    """Whole-pixel disparities of the rim pixels by a window cut to their side.
+
+    left : (h, w) crop of the left image at columns x0..; right_rows : (h, W) the right
+    image's same rows, whole; side, rim : (h, w) bool, the region's pixels and its band pixels;
+    d_lo, d_hi : (h, w) the least and largest matched disparities around each pixel. Each rim
+    pixel searches every whole disparity from 2 below d_lo to 2 above d_hi, its cost the mean squared difference of the locally normalised images
+    over the window's pixels of its own side (WINDOW_PX square), and the parabola through the
+    best cost and its two neighbours gives the start of the sub-pixel refinement."""
+    L = normalise(left)
+    R = normalise(right_rows)
+    h, w = L.shape
+    W = R.shape[1]
+    lo = np.where(rim, np.floor(d_lo) - 2, 0)
+    hi = np.where(rim, np.ceil(d_hi) + 2, 0)
+    d_min, d_max = int(lo[rim].min()), int(hi[rim].max())
+    sidef = side.astype(np.float32)
+    k = (WINDOW_PX, WINDOW_PX)
+    count = cv2.boxFilter(sidef, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    xs = np.arange(w)
+    costs = np.full((d_max - d_min + 1, h, w), np.inf, np.float32)
+    for j, d in enumerate(range(d_min, d_max + 1)):
+        cols = xs + x0 - d
+        ok = (cols >= 0) & (cols < W)
+        shifted = np.zeros((h, w), np.float32)
+        shifted[:, ok] = R[:, cols[ok]]
+        e = (L - shifted) ** 2 * sidef
+        c = cv2.boxFilter(e, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = c / count
+        inside = (d >= lo) & (d <= hi) & rim & np.isfinite(c)
+        costs[j] = np.where(inside, c, np.inf)
+    best = np.argmin(costs, axis=0)
+    jj = np.clip(best, 1, costs.shape[0] - 2)
+    c0 = np.take_along_axis(costs, (jj - 1)[None], 0)[0]
+    c1 = np.take_along_axis(costs, jj[None], 0)[0]
+    c2 = np.take_along_axis(costs, (jj + 1)[None], 0)[0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = c0 - 2 * c1 + c2
+        frac = np.where(np.isfinite(den) & (den > 0) & (best == jj), 0.5 * (c0 - c2) / den, 0.0)
+    return d_min + best + np.clip(frac, -0.5, 0.5)
+
+
+def _pad_cols(a: np.ndarray, x0: int, width: int) -> np.ndarray:
+    """A crop of columns x0.. placed back into rows of the full width (zeros / False elsewhere),
+    so the refinement sees the right image's columns the disparities point to."""
+    full = np.zeros((a.shape[0], width), dtype=a.dtype)
+    full[:, x0 : x0 + a.shape[1]] = a
+    return full
