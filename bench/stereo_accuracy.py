@@ -37,8 +37,9 @@ from bench.machine import describe
 from client_sim import foodcam_models as F
 from client_sim.ir_camera import FOODCAM, PHONE, StereoRig
 from client_sim.stereo import make_stereo_capture
+from server.pipeline.depth import depth_source
 from server.pipeline.run import PipelineParams, measure_scene
-from server.pipeline.stereo import StereoParams, depth_from_stereo
+from server.pipeline.stereo import StereoParams
 
 DEVICE_PATTERN_SEED = 424242  # one projector per rig, as one device is one pattern
 
@@ -75,8 +76,8 @@ def run(rig: StereoRig, layout: list[F.Trial], yaw: float, fills: tuple[str, ...
                 params = StereoParams(fill=fill)
             t0 = time.perf_counter()
             try:
-                if params.fill not in depths:  # for its coverage figures
-                    depths[params.fill] = depth_from_stereo(inputs.stereo, params)
+                if params.fill not in depths:  # for its coverage figures, as measure_scene matches it
+                    depths[params.fill] = depth_source(inputs, params, [mask]).stereo
                 depth = depths[params.fill]
                 sv = measure_scene(
                     inputs, [mask], [item["label"] if with_labels else None], params=PipelineParams(stereo=params)

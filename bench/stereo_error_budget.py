@@ -35,9 +35,9 @@ from bench.stereo_accuracy import DEVICE_PATTERN_SEED
 from client_sim import foodcam_models as F
 from client_sim.ir_camera import FOODCAM, PHONE
 from client_sim.stereo import make_stereo_capture
+from server.pipeline.depth import depth_source
 from server.pipeline.inputs import Reference
 from server.pipeline.run import measure_scene
-from server.pipeline.stereo import depth_from_stereo
 
 RIM_PX = 3
 
@@ -74,7 +74,7 @@ def measure(rig, tr, yaw: float, models: dict) -> dict:
         x = x if plate else dataclasses.replace(x, reference=Reference())
         return measure_scene(x, [mask], [None]).items[0].volume_ml / truth * 100 - 100
 
-    st = depth_from_stereo(inp.stereo)
+    st = depth_source(inp, masks=[mask]).stereo  # matched as measure_scene matches it
     zt = cap.depth_truth_m
     dt = np.where(zt > 0, st.intrinsics.fx * st.baseline_m / np.where(zt > 0, zt, 1.0), np.nan)
     e = st.disparity_px - dt
