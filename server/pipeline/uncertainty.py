@@ -17,7 +17,8 @@ volume_ml_sd combines, in quadrature:
   occluded gap behind its edges that is food: the profile is read from three pixels at the
   contour, finer than any sensor resolves (a stereo matcher's window, a phone's smoothing),
   so the share is taken as unresolved between a wall's 0 and an edge along the line of
-  sight's 1 (uniform: sd 1/sqrt(12) of the gap);
+  sight's 1 (uniform), and the term is the RMS error of the share counted, s, about it:
+  sqrt((s - 1/2)^2 + 1/12) of the gap;
 - the shape prior's;
 - and the depth scale's, 3 x its relative sd (the shared part: the totals add it linearly).
 """
@@ -197,7 +198,10 @@ def item_volume(
         n_eff = max(n_own / params.stereo_window_px, 1.0)
         dz = st.depth_resolution_mm_at(z_item) * 1e-3 * np.sqrt(1.0 / n_eff + params.stereo_common_share**2)
         sd_stereo = fp_m2 * dz
-    sd_gap = params.gap_share_sd * integral.gap_m3 if integral.profile_read else 0.0
+    sd_gap = 0.0
+    if integral.profile_read:
+        # the RMS error of the share counted about a share uniform on [0, 1]
+        sd_gap = integral.gap_m3 * float(np.hypot(integral.gap_share_mean - 0.5, params.gap_share_sd))
     sd_geom_m3 = float(
         np.sqrt(
             sd_noise**2

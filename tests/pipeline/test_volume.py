@@ -449,3 +449,15 @@ def test_clipped_sd_ignores_the_table_beside_the_plate():
     # Starting from a band of 2.4 mm (three white-noise sds), the clipping widens to the
     # floor's own spread and never reaches the table.
     assert clipped_sd(np.concatenate([floor, table]), 0.0024) == pytest.approx(0.0018, rel=0.1)
+
+
+def test_without_a_label_the_sd_carries_the_unresolved_gap_share():
+    # The box at 30 degrees, block-averaged depth: without a label the share of the gap
+    # behind its far wall is read from three pixels the sensor has smoothed (they look
+    # rounded: most of the gap is counted, +14 %), so the sd holds that share's error about a
+    # share uniform on [0, 1] and covers the error within 2 sd; a walled class knows its share
+    # and claims less.
+    plain, item = _rel_err(BOX, None, Pose(tilt_deg=30.0, distance_m=0.4), depth_ss=4)
+    _, walled = _rel_err(BOX, "brownie", Pose(tilt_deg=30.0, distance_m=0.4), depth_ss=4)
+    assert item.volume_ml_sd > 1.5 * walled.volume_ml_sd
+    assert abs(plain) * BOX.volume_m3 * 1e6 < 2.0 * item.volume_ml_sd
