@@ -18,7 +18,9 @@ so Z = f B / d. Steps (depth_from_stereo):
 5. Left-right check: a left disparity d at x is kept when the right map at x - d agrees within
    ``lr_tolerance_px``; small islands of disparity that differ from their surroundings
    (speckles) are removed.
-6. Holes (stereo_fill): occlusions take the background's disparity, mismatches inside one
+6. With the items' regions (their masks in the left rectified frame), the pixels near their
+   outlines are matched again with windows cut to their own side (stereo_edges).
+7. Holes (stereo_fill): occlusions take the background's disparity, mismatches inside one
    surface are filled from their rim, holes across a depth edge stay empty. FOODCAM's Gaussian
    interpolation and median filter is the alternative ``fill="foodcam"``.
 
