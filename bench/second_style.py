@@ -125,7 +125,14 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
                 NamedItem(k, None, f"food {k}", point=inner_point(m) if mode == "tapped" else None)
                 for k, m in enumerate(gt)
             ]
-            a = assign_named_items(named, out.items, scored.item_class_scores, inputs.rgb, known_labels=known)
+            a = assign_named_items(
+                named,
+                out.items,
+                scored.item_class_scores,
+                inputs.rgb,
+                known_labels=known,
+                references=[d.mask for d in out.references],
+            )
             masks = {x.item.index: x.detection.mask for x in a.assigned}
             order = sorted(masks)
             ml = volumes(inputs, [masks[k] for k in order], [None] * len(order), [d.mask for d in out.references])

@@ -138,7 +138,9 @@ def _named(inputs: CaptureInputs, segmenter: Segmenter) -> FoundItems:
         )
         for i, h in enumerate(inputs.items)
     ]
-    found = assign_named_items(named, seg.items, class_scores, inputs.rgb, known_labels=known)
+    found = assign_named_items(
+        named, seg.items, class_scores, inputs.rgb, known_labels=known, references=[d.mask for d in seg.references]
+    )
     shape = inputs.rgb.shape[:2]
     by_index = {a.item.index: a for a in found.assigned}
     missing = {u.item.index: u.warning for u in found.unassigned}

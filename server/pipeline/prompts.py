@@ -15,7 +15,11 @@ participant's named items, in this order of evidence:
     1. an item with a point gets the instance whose mask holds the point, or else a mask cut
        from the prompt (source "prompt"); an instance holding the taps of several items (the
        segmenter merged touching foods) is split between them along the image's colour edges
-       (watershed from the taps; source "point");
+       (watershed from the taps; source "point"). Then every tapped item's mask is re-cut
+       around its tap (server.pipeline.tap_cut): a partial instance grows to the food's
+       colour edges, a portion's separate pieces join it, the other taps and the plates' rims
+       bound it, an instance nobody tapped that the cut covers for the most part is taken as
+       a fragment of it, and pixels two cuts claim are shared along colour edges;
     2. an item with a box gets the instance that best fills the box (IoU of the mask's box with
        it >= 0.3), or else a mask cut from the box;
     3. the rest, together (Hungarian assignment on the class scores): an item naming a food
@@ -33,6 +37,7 @@ instances no item claimed are returned as `unclaimed` (foods the participant did
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -43,6 +48,7 @@ from scipy.optimize import linear_sum_assignment
 from core.food_classes import GENERIC_FOOD
 from server.pipeline.detections import Detection
 from server.pipeline.masks import mask_box
+from server.pipeline.tap_cut import cut_at_tap, grabcut, others_mask, rim_band, share_contested
 
 Point = tuple[float, float]
 Box = tuple[float, float, float, float]
@@ -152,6 +158,7 @@ def mask_from_prompt(
     radius_frac: float = 0.12,
     iterations: int = 4,
     min_area_px: int = 50,
+    max_px: int = 40000,
 ) -> np.ndarray | None:
     """The (H, W) bool mask of the item at a tap and/or inside a box, or None.
 
@@ -161,6 +168,7 @@ def mask_from_prompt(
         raw masks); the instance most probable at the point (>= 0.5) is taken when one is
     radius_frac : a tap without a box cuts within a disc of this share of the image's shorter
         side (sure food within a sixth of it, sure background beyond 2.5 times it)
+    max_px : GrabCut runs on the seeds' extent scaled down to at most this many pixels
     Raises ValueError when neither point nor box is given or they are outside the image.
     """
     rgb = np.asarray(rgb)
@@ -205,18 +213,18 @@ def mask_from_prompt(
             prior = d2 <= r * r
             seeds[prior] = cv2.GC_PR_FGD
         seeds[d2 <= (r / 6) ** 2] = cv2.GC_FGD
-    if not (seeds == cv2.GC_BGD).any():  # GrabCut needs background samples: the image's border
-        seeds[[0, -1], :] = cv2.GC_BGD
-        seeds[:, [0, -1]] = cv2.GC_BGD
-    cv2.grabCut(
-        np.ascontiguousarray(rgb[..., ::-1]),
-        seeds,
-        None,
-        np.zeros((1, 65)),
-        np.zeros((1, 65)),
-        iterations,
-        cv2.GC_INIT_WITH_MASK,
-    )
+    # GrabCut on the seeds' extent and a margin of sure background around it (its colour samples)
+    ys, xs = np.nonzero(seeds != cv2.GC_BGD)
+    margin = max(8, (ys.max() - ys.min() + xs.max() - xs.min()) // 8)
+    cy0, cy1 = max(0, ys.min() - margin), min(h, ys.max() + margin + 1)
+    cx0, cx1 = max(0, xs.min() - margin), min(w, xs.max() + margin + 1)
+    sub = seeds[cy0:cy1, cx0:cx1].copy()
+    if not (sub == cv2.GC_BGD).any():  # GrabCut needs background samples: the crop's border
+        sub[[0, -1], :] = cv2.GC_BGD
+        sub[:, [0, -1]] = cv2.GC_BGD
+    cut, _ = grabcut(rgb[cy0:cy1, cx0:cx1], sub, iterations, max_px=max_px)
+    seeds = np.full((h, w), cv2.GC_BGD, np.uint8)
+    seeds[cy0:cy1, cx0:cx1] = np.where(cut, cv2.GC_PR_FGD, cv2.GC_BGD)
     fg = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
     if bx is None and prior is not None and fg.sum() > 2 * prior.sum():
         # GrabCut ran into the plate or the table (their colours overlap the food's): keep the
@@ -245,6 +253,49 @@ def split_between_taps(rgb: np.ndarray, mask: np.ndarray, points: Sequence[Point
 
 
 # ---------------------------------------------------------------------------- assignment
+
+
+def _recut_tapped(
+    rgb: np.ndarray,
+    named: Sequence[NamedItem],
+    items: Sequence[Detection],
+    result: dict[int, Assigned],
+    taken: set[int],
+    references: Sequence[np.ndarray],
+) -> None:
+    """Each tapped item's mask (its instance, its share of a split one, or its prompt cut)
+    re-cut from the image around its tap (tap_cut.cut_at_tap). The other taps and the plates'
+    rims are background; the other tapped items' masks and the instances no item took are
+    contested ground. An untaken instance that the cuts cover for the most part is a fragment
+    of the tapped food and is taken with it; any other keeps its pixels (a food nobody named).
+    Pixels two cuts claim are shared along colour edges (tap_cut.share_contested). `result`
+    and `taken` are updated in place; masks stay exclusive."""
+    tapped = [it for it in named if it.point is not None and it.index in result]
+    if not tapped:
+        return
+    shape = rgb.shape[:2]
+    free = [k for k in range(len(items)) if k not in taken]
+    before = [result[it.index].detection.mask for it in tapped]
+    rim = np.logical_or.reduce([rim_band(r) for r in references if np.asarray(r).any()] or [np.zeros(shape, bool)])
+    cuts = []
+    for i, it in enumerate(tapped):
+        points = [o.point for o in named if o.point is not None and o.index != it.index]
+        held = [m for j, m in enumerate(before) if j != i] + [items[k].mask for k in free]
+        contested = np.logical_or.reduce(held) if held else np.zeros(shape, bool)
+        m = cut_at_tap(rgb, it.point, before[i], others_mask(shape, [], points), contested, rim)
+        cuts.append(before[i] if m is None else m)
+    cut_any = np.logical_or.reduce(cuts)
+    for k in free:
+        inst = items[k].mask
+        if (inst & cut_any).sum() >= 0.5 * inst.sum():
+            taken.add(k)
+        else:
+            cuts = [c & ~inst for c in cuts]
+    for it, m, old in zip(tapped, share_contested(rgb, cuts), before):
+        if m.sum() < 50 or not _holds(m, it.point) or np.array_equal(m, old):
+            continue
+        a = result[it.index]
+        result[it.index] = dataclasses.replace(a, detection=dataclasses.replace(a.detection, mask=m, box=mask_box(m)))
 
 
 def _box_iou(a: Box, b: Box) -> float:
@@ -276,6 +327,7 @@ def assign_named_items(
     known_labels: frozenset[str] | set[str] = frozenset(),
     min_probability: float = 0.1,
     probabilities: np.ndarray | None = None,
+    references: Sequence[np.ndarray] = (),
 ) -> Assignment:
     """Match the segmenter's food items to the participant's named items (module docstring).
 
@@ -287,6 +339,8 @@ def assign_named_items(
         any food (the generic label or an instance the model cannot name)
     min_probability : smallest class probability that pairs an item by class
     probabilities : optional (K, H, W) float32 raw instance probabilities for prompt cuts
+    references : (H, W) bool masks of the plates and bowls found; their rim bands are known
+        not to be food when a tapped item is re-cut
     """
     if class_scores is None:
         class_scores = [{d.label: d.score} for d in items]
@@ -348,6 +402,9 @@ def assign_named_items(
                 continue
         if not cut(item, "prompt"):
             missing.append(Unassigned(item, _recapture(item, "at the point or box given")))
+
+    if rgb is not None:
+        _recut_tapped(rgb, named, items, result, taken, references)
 
     # 3a: items naming a food the model knows, by its probability (Hungarian over them all)
     rest = [it for it in named if it.index not in result and it.point is None and it.box is None]
