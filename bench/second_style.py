@@ -13,7 +13,8 @@ camera of another field of view (the style's docstring). Printed, class-agnostic
   misses as 100 % errors;
 - with the items named (each a free-text food the model cannot name, as a participant types
   it) and with a tap on each (its mask's innermost point): recall after
-  server.pipeline.prompts.assign_named_items, and the volume MAPE of the named items.
+  server.pipeline.prompts.assign_named_items, and the volume MAPE of the named items, beside
+  the true masks' MAPE on the same items.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
     known = {x for x in seg.labels[1:] if x not in seg.reference_classes and x != GENERIC_FOOD}
     rng = np.random.default_rng(seed)
     food_rec, ref_rec = [], []
-    err = {"true": [], "seg": [], "seg_miss100": [], "named": [], "tapped": []}
+    err = {"true": [], "seg": [], "seg_miss100": [], "named": [], "tapped": [], "named_true": [], "tapped_true": []}
     named_hits = {"named": 0, "tapped": 0}
     n_items, t0, seg_ms = 0, time.time(), []
     for _ in range(n):
@@ -140,8 +141,11 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
                 if (masks[k] & gt[k]).sum() / max((masks[k] | gt[k]).sum(), 1) >= 0.5:
                     named_hits[mode] += 1
                 e = abs(ml[j] - truth_ml[k]) / truth_ml[k]
+                e_true = abs(true_ml[k] - truth_ml[k]) / truth_ml[k]
                 if np.isfinite(e):
                     err[mode].append(e)
+                    if np.isfinite(e_true):
+                        err[f"{mode}_true"].append(e_true)
     food, ref = summarise(food_rec, n), summarise(ref_rec, n)
     print(f"machine: {describe()}")
     print(
@@ -166,7 +170,7 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
     for mode, what in (("named", "named (free text, no tap)"), ("tapped", "named with a tap on each")):
         print(
             f"  items {what}: recall@0.5 {named_hits[mode] / max(n_items, 1):.3f}, volume MAPE {mape(err[mode]):.1f} % "
-            f"over {len(err[mode])} measured"
+            f"over {len(err[mode])} measured (true masks on the same items: {mape(err[f'{mode}_true']):.1f} %)"
         )
 
 
