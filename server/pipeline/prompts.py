@@ -305,6 +305,35 @@ def _box_iou(a: Box, b: Box) -> float:
     return inter / union if union > 0 else 0.0
 
 
+def _tapped_instance(items: Sequence[Detection], point: Point, fingertip: float = 0.025) -> int | None:
+    """The instance a tap is on: the one holding the tapped pixel, unless that pixel is on a
+    detached stray part of it (its connected part there under half of it) and another instance
+    covers more of the fingertip around the tap (a disc of `fingertip` times the image's
+    shorter side), as where a neighbour's mask spilled a blob into the tapped food. None when
+    no instance holds the pixel."""
+    if not items:
+        return None
+    h, w = items[0].mask.shape
+    x, y = int(point[0]), int(point[1])
+    if not (0 <= x < w and 0 <= y < h):
+        return None
+    at = [k for k, d in enumerate(items) if d.mask[y, x]]
+    if not at:
+        return None
+    k0 = at[0]
+    part = _component_at(items[k0].mask, x, y)
+    if part is None or 2 * np.count_nonzero(part) >= np.count_nonzero(items[k0].mask):
+        return k0
+    r = fingertip * min(h, w)
+    ri = int(np.ceil(r))
+    y0, y1, x0, x1 = max(0, y - ri), min(h, y + ri + 1), max(0, x - ri), min(w, x + ri + 1)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    near = (xx - x) ** 2 + (yy - y) ** 2 <= r * r
+    counts = [int(np.count_nonzero(d.mask[y0:y1, x0:x1] & near)) for d in items]
+    best = int(np.argmax(counts))
+    return best if counts[best] > counts[k0] else k0
+
+
 def _holds(mask: np.ndarray, point: Point) -> bool:
     x, y = int(point[0]), int(point[1])
     return 0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and bool(mask[y, x])
@@ -371,7 +400,7 @@ def assign_named_items(
     if rgb is not None:
         items = list(items)
         for k, d in enumerate(items):
-            tapped = [it for it in named if it.point is not None and _holds(d.mask, it.point)]
+            tapped = [it for it in named if it.point is not None and _tapped_instance(items, it.point) == k]
             if len(tapped) > 1:
                 parts = split_between_taps(rgb, d.mask, [it.point for it in tapped])
                 for it, part in zip(tapped, parts):
@@ -388,10 +417,10 @@ def assign_named_items(
             x, y = int(item.point[0]), int(item.point[1])
             if not (0 <= x < shape[1] and 0 <= y < shape[0]):
                 raise ValueError(f"item {item.index}: point {item.point} is outside the {shape[1]}x{shape[0]} image")
-            hits = [k for k, d in enumerate(items) if k not in taken and d.mask[y, x]]
-            if hits:
-                taken.add(hits[0])
-                result[item.index] = Assigned(item, items[hits[0]], hits[0], "point", 1.0)
+            hit = _tapped_instance(items, item.point)
+            if hit is not None and hit not in taken:
+                taken.add(hit)
+                result[item.index] = Assigned(item, items[hit], hit, "point", 1.0)
                 continue
         elif item.box is not None:
             ious = [(_box_iou(d.box, item.box), k) for k, d in enumerate(items) if k not in taken]

@@ -114,17 +114,22 @@ def cut_at_tap(
         extends this many equivalent radii beyond the guess
     max_px : GrabCut runs on the crop scaled down to at most this many pixels (its cost grows
         with them), the edges then settled at full resolution by `half_covered`
-    The cut always holds the tap; None when the guess does not hold it, or the tap's part of
-    the cut is smaller than min_area_px.
+    The cut always holds the tap; None when the tap is neither in the guess nor beside it, or
+    the tap's part of the cut is smaller than min_area_px.
     """
     rgb = np.asarray(rgb)
     guess = np.asarray(guess, bool)
     h, w = guess.shape
     x, y = int(point[0]), int(point[1])
     area = int(np.count_nonzero(guess))
-    if area < min_area_px or not guess[y, x]:
+    if area < min_area_px:
         return None
     r_eq = np.sqrt(area / np.pi)
+    if not guess[y, x]:  # the tap is on the food: a tap just off the guess (a hole, an edge) joins it
+        tap = disc(guess.shape, point, max(2.0, 0.2 * r_eq))
+        if not (_dilate(tap, 1) & guess).any():
+            return None
+        guess = guess | tap
     grow = max(3, int(reach * r_eq))
     far = max(grow, int(pieces_reach * r_eq))
     ys, xs = np.nonzero(guess)

@@ -129,3 +129,19 @@ def test_the_same_capture_cuts_the_same_each_time():
     cv2.kmeans(rng.random((50, 3)).astype(np.float32), 3, None, (cv2.TERM_CRITERIA_MAX_ITER, 5, 0), 1, 2)
     # OpenCV's generator has moved on (k-means with random centres); GrabCut's start must not
     assert first is not None and np.array_equal(first, cut_at_tap(img, (145, 115), guess))
+
+
+def test_a_stray_blob_of_a_neighbours_mask_under_the_tap_does_not_take_the_tap():
+    rng = np.random.default_rng(6)
+    h, w = 240, 320
+    a, b = disc(h, w, 130, 120, 28), disc(h, w, 200, 120, 28)
+    img = render(h, w, [(a, (120, 80, 50)), (b, (220, 150, 40))], rng)
+    blob = disc(h, w, 130, 120, 3)  # the neighbour's mask spilled a blob into a, right where a is tapped
+    items = [
+        Detection("food", 0.6, mask_box(a & ~blob), a & ~blob),
+        Detection("food", 0.7, mask_box(b | blob), b | blob),
+    ]
+    named = [NamedItem(0, None, "dates", point=(130, 120)), NamedItem(1, None, "mango", point=(200, 120))]
+    got = {x.item.index: x for x in assign_named_items(named, items, None, img).assigned}
+    assert got[0].detection_index == 0 and iou(got[0].detection.mask, a) >= 0.93
+    assert iou(got[1].detection.mask, b) >= 0.93
