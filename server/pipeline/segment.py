@@ -469,6 +469,7 @@ def refine_edges(
     seeds[p_cut >= 0.95] = cv2.GC_FGD
     if not (seeds == cv2.GC_FGD).any() or not (seeds == cv2.GC_BGD).any():
         return None
+    cv2.setRNGSeed(0)  # GrabCut's k-means starts from random centres: the same capture cuts the same each time
     cv2.grabCut(crop, seeds, None, np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
     cut = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
     if scale < 1.0:  # back to the image's pixels, the edge interpolated between the cut's cells
