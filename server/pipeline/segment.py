@@ -419,10 +419,6 @@ class OnnxSegmenter:
         return Detection(label=best.label, score=best.score, box=lead.box, mask=lead.mask)
 
 
-# GrabCut crops beyond this many pixels are cut at a smaller scale (refine_edges).
-REFINE_MAX_PIXELS = 16_000
-
-
 def _internal_size(text: str | None) -> tuple[int, int] | None:
     """The metadata's `input_size` "[H, W]" (the size the graph resizes any image to), or None."""
     try:
@@ -432,16 +428,11 @@ def _internal_size(text: str | None) -> tuple[int, int] | None:
     return (h, w) if h > 0 and w > 0 else None
 
 
-def refine_edges(
-    rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: int = 12, max_pixels: int | None = REFINE_MAX_PIXELS
-) -> np.ndarray | None:
+def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: int = 12) -> np.ndarray | None:
     """Re-cut one object's mask along the image's colours with GrabCut, on a crop around it.
 
     rgb : (H, W, 3) uint8 RGB; prob : (H, W) float32 mask probabilities of the object
     margin_px : crop margin beyond the pixels of probability >= 0.1 (background colour samples)
-    max_pixels : a larger crop is cut at a scale where it has this many pixels (None: never).
-        GrabCut's time grows with the crop's pixels; an edge placed to a fixed fraction of the
-        object's size is placed to the same share of its area, so a large object loses no IoU.
     Returns the (H, W) bool mask, or None when the probabilities give no sure object or no sure
     background to learn the two colour models from.
     """
@@ -452,31 +443,17 @@ def refine_edges(
     y0, y1 = max(0, ys.min() - margin_px), min(h, ys.max() + margin_px + 1)
     x0, x1 = max(0, xs.min() - margin_px), min(w, xs.max() + margin_px + 1)
     p = prob[y0:y1, x0:x1]
-    crop = np.ascontiguousarray(rgb[y0:y1, x0:x1, ::-1])  # GrabCut's colour models do not care, but it expects BGR
-    ch, cw = p.shape
-    scale = 1.0 if max_pixels is None else min(1.0, float(np.sqrt(max_pixels / (ch * cw))))
-    if scale < 1.0:
-        size = (max(8, round(cw * scale)), max(8, round(ch * scale)))
-        crop, p_cut = (
-            cv2.resize(crop, size, interpolation=cv2.INTER_AREA),
-            cv2.resize(p, size, interpolation=cv2.INTER_AREA),
-        )
-    else:
-        p_cut = p
-    seeds = np.full(p_cut.shape, cv2.GC_BGD, np.uint8)
-    seeds[p_cut >= 0.1] = cv2.GC_PR_BGD
-    seeds[p_cut >= 0.5] = cv2.GC_PR_FGD
-    seeds[p_cut >= 0.95] = cv2.GC_FGD
+    seeds = np.full(p.shape, cv2.GC_BGD, np.uint8)
+    seeds[p >= 0.1] = cv2.GC_PR_BGD
+    seeds[p >= 0.5] = cv2.GC_PR_FGD
+    seeds[p >= 0.95] = cv2.GC_FGD
     if not (seeds == cv2.GC_FGD).any() or not (seeds == cv2.GC_BGD).any():
         return None
+    crop = np.ascontiguousarray(rgb[y0:y1, x0:x1, ::-1])  # GrabCut's colour models do not care, but it expects BGR
     cv2.setRNGSeed(0)  # GrabCut's k-means starts from random centres: the same capture cuts the same each time
     cv2.grabCut(crop, seeds, None, np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
-    cut = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
-    if scale < 1.0:  # back to the image's pixels, the edge interpolated between the cut's cells
-        cut = cv2.resize(cut.astype(np.float32), (cw, ch), interpolation=cv2.INTER_LINEAR) >= 0.5
-        cut = (cut | (p >= 0.95)) & (p >= 0.1)
     out = np.zeros((h, w), bool)
-    out[y0:y1, x0:x1] = cut
+    out[y0:y1, x0:x1] = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
     return out
 
 

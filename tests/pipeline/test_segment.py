@@ -330,12 +330,10 @@ def test_edge_refinement_snaps_a_blocky_mask_to_the_object():
     # some plate in the sure-food core, so not exactly 1).
     assert before < 0.9 and after >= 0.95
     assert refine_edges(rgb, np.full((H, W), 0.6, np.float32), 1) is None  # no sure food, no sure background
-    # The same capture cuts the same each time, on any thread; a crop above max_pixels is cut at
-    # a smaller scale and still follows the edge.
+    # The same capture cuts the same each time, on any thread.
     with ThreadPoolExecutor(max_workers=3) as pool:
         again = list(pool.map(lambda _: refine_edges(rgb, prob, 1), range(3)))
     assert all(np.array_equal(a, refine_edges(rgb, prob, 1)) for a in again)
-    assert iou(refine_edges(rgb, prob, 1, max_pixels=900), food) >= 0.9
 
 
 def test_segment_refines_food_but_not_references_and_can_be_turned_off(tmp_path):
