@@ -1,20 +1,24 @@
 """overlay.png of a result version: drawn the first time it is asked for, then kept.
 
-A run stores what the picture is made of (the item label image, a bowl's volume levels) and
-the result's items; the picture itself is drawn from those and the capture's stored rgb by
-server.pipeline.overlay.draw_overlay at the working resolution, the one the run measured at.
-Most captures of a study are never looked at one by one, so a run does not spend its time
-(or the blob store its space) on a picture nobody opens. The first request stores it as the
-version's `overlay` artefact; two first requests at once store the same bytes once.
+A run stores what the picture is made of (the item label image, a bowl's volume levels, both in
+the upload's pixels) and the result's items; the picture itself is drawn from those and the
+capture's stored rgb by server.pipeline.overlay.draw_overlay at the working resolution, so the
+capture's own request does not wait for a picture that may be looked at later or never. The
+first request (the web page's thumbnails included) stores it as the version's `overlay`
+artefact; two first requests at once store the same bytes once. Keeping it is best effort: a
+request that drew the picture answers with it even if the database will not take it now.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 
 import cv2
 import numpy as np
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from server.blobs import BlobStore
@@ -23,26 +27,24 @@ from server.pipeline.decode import decode_rgb
 from server.pipeline.overlay import draw_overlay, encode_png_rgb
 from server.pipeline.working import working_size
 
+log = logging.getLogger(__name__)
+
 
 def levels_json(levels: tuple[tuple[float, np.ndarray], ...]) -> bytes:
-    """A bowl's drawn volume levels as stored with its result version."""
+    """A bowl's drawn volume levels as stored with its result version (points in upload pixels)."""
     doc = [{"volume_ml": float(v), "points": np.round(np.asarray(p, dtype=np.float64), 2).tolist()} for v, p in levels]
     return json.dumps(doc, separators=(",", ":")).encode()
 
 
-def _levels(data: bytes | None) -> tuple[tuple[float, np.ndarray], ...]:
+def _levels(data: bytes | None, scale: tuple[float, float]) -> tuple[tuple[float, np.ndarray], ...]:
+    """Stored levels, their points taken from upload pixels to the drawing's by scale (sx, sy)."""
     if not data:
         return ()
+    s = np.asarray(scale)
     return tuple(
-        (float(level["volume_ml"]), np.asarray(level["points"], dtype=np.float64)) for level in json.loads(data)
+        (float(level["volume_ml"]), (np.asarray(level["points"], dtype=np.float64).reshape(-1, 2) + 0.5) * s - 0.5)
+        for level in json.loads(data)
     )
-
-
-def _artefact(blobs: BlobStore, result: Result, kind: str) -> bytes | None:
-    for a in result.artefacts:
-        if a.kind == kind:
-            return blobs.get(a.sha256)
-    return None
 
 
 def _rgb(blobs: BlobStore, capture: Capture) -> np.ndarray:
@@ -52,43 +54,56 @@ def _rgb(blobs: BlobStore, capture: Capture) -> np.ndarray:
 
 
 def overlay_png(
-    session: Session, blobs: BlobStore, capture: Capture, result: Result | None, working_pixels: int
+    session: Session,
+    blobs: BlobStore,
+    artefact: Callable[[Result | None, str], bytes | None],
+    capture: Capture,
+    result: Result | None,
+    *,
+    working_pixels: int,
+    slot: Callable[[], AbstractContextManager],
 ) -> bytes:
     """The overlay of `result` (the rgb image alone when there is no measured result).
 
-    working_pixels : the pipeline's working resolution (Limits.working_pixels), so the picture
-        has the size the run measured at and the levels' pixels fall where they were drawn.
+    artefact : reads one artefact of a result version (Processor.artefact)
+    working_pixels : the pipeline's working resolution (Limits.working_pixels): the picture
+        has the size a run measures at
+    slot : a place among the process's bounded runs (Processor.slot): drawing decodes the
+        full upload, so concurrent drawings are bounded like runs
     """
-    stored = None if result is None else _artefact(blobs, result, "overlay")
+    stored = artefact(result, "overlay")
     if stored is not None:
         return stored
-    rgb = _rgb(blobs, capture)
-    labels_png = None if result is None else _artefact(blobs, result, "item_labels")
-    if labels_png is None:  # not measured (yet), or failed: the photo as it is
-        return encode_png_rgb(rgb)
-    h, w = rgb.shape[:2]
-    ww, wh = working_size(w, h, working_pixels)
-    labels = cv2.imdecode(np.frombuffer(labels_png, np.uint8), cv2.IMREAD_UNCHANGED)
-    if (ww, wh) != (w, h):
-        rgb = cv2.resize(rgb, (ww, wh), interpolation=cv2.INTER_AREA)
-    if labels.shape != (wh, ww):
-        labels = cv2.resize(labels, (ww, wh), interpolation=cv2.INTER_NEAREST)
-    picture = draw_overlay(
-        rgb, labels, list(result.body.get("items", [])), levels=_levels(_artefact(blobs, result, "overlay_levels"))
-    )
-    data = encode_png_rgb(picture)
+    labels_png = artefact(result, "item_labels")
+    with slot():
+        rgb = _rgb(blobs, capture)
+        if labels_png is None:  # not measured (yet), or failed: the photo as it is
+            return encode_png_rgb(rgb)
+        h, w = rgb.shape[:2]
+        ww, wh = working_size(w, h, working_pixels)
+        labels = cv2.imdecode(np.frombuffer(labels_png, np.uint8), cv2.IMREAD_UNCHANGED)
+        if (ww, wh) != (w, h):
+            rgb = cv2.resize(rgb, (ww, wh), interpolation=cv2.INTER_AREA)
+        if labels.shape != (wh, ww):
+            labels = cv2.resize(labels, (ww, wh), interpolation=cv2.INTER_NEAREST)
+        levels = _levels(artefact(result, "overlay_levels"), (ww / w, wh / h))
+        data = encode_png_rgb(draw_overlay(rgb, labels, list(result.body.get("items", [])), levels=levels))
     _keep(session, blobs, result, data)
     return data
 
 
 def _keep(session: Session, blobs: BlobStore, result: Result, data: bytes) -> None:
-    """Store the drawn picture as the version's artefact; a concurrent first request may have
-    stored it already (the same bytes: drawing is deterministic)."""
-    sha = blobs.put(data)
-    session.add(
-        ResultArtefact(result_id=result.id, kind="overlay", sha256=sha, size_bytes=len(data), content_type="image/png")
-    )
+    """Store the drawn picture as the version's artefact. A concurrent first request may have
+    stored it already (the same bytes: drawing is deterministic), and a database that will not
+    take the row now only means the next request draws it again."""
     try:
+        sha = blobs.put(data)
+        session.add(
+            ResultArtefact(
+                result_id=result.id, kind="overlay", sha256=sha, size_bytes=len(data), content_type="image/png"
+            )
+        )
         session.commit()
-    except IntegrityError:
+    except (SQLAlchemyError, OSError) as exc:
         session.rollback()
+        log.info("overlay of result %s not kept (%s): it is drawn again next time", result.id, type(exc).__name__)

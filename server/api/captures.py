@@ -175,7 +175,16 @@ def get_overlay_png(
     alone while the capture is not measured)."""
     capture = _readable_capture(session, principal, id)
     result = _result(session, capture, result_version)
-    return _png(overlay_png(session, blobs, capture, result, processor.limits.working_pixels))
+    png = overlay_png(
+        session,
+        blobs,
+        processor.artefact,
+        capture,
+        result,
+        working_pixels=processor.limits.working_pixels,
+        slot=processor.slot,
+    )
+    return _png(png)
 
 
 @router.get("/{id}/masks.png", response_class=Response, responses={**PNG_RESPONSE, **errors(401, 403, 404, 422)})

@@ -150,8 +150,9 @@ class Result(Base):
 
 
 class ResultArtefact(Base):
-    """A picture of one result version (depth_used, item_labels, reference_labels, overlay),
-    in the blob store under `sha256`."""
+    """An artefact of one result version in the blob store under `sha256`: the pictures a run
+    stores (depth_used, item_labels, reference_labels), a bowl's overlay_levels (JSON), and the
+    overlay once it was first asked for (server/overlays.py)."""
 
     __tablename__ = "result_artefacts"
     __table_args__ = (UniqueConstraint("result_id", "kind", name="uq_result_artefacts_kind"),)

@@ -128,8 +128,8 @@ class Artefacts:
     reference_labels : (H, W) uint16 at rgb resolution, 0 = none, k = the k-th plate or bowl found
     depth_used_m : (h, w) float32 metres, the depth the volumes were computed from (0 = none)
     overlay_levels : a bowl's volume levels as the overlay draws them: (volume_ml, (n, 2) rgb
-        pixels at the working resolution) each. The overlay itself (overlay.draw_overlay) is
-        drawn from these artefacts when it is first asked for, not by every run.
+        pixels) each. The overlay itself (overlay.draw_overlay, server/overlays.py) is drawn
+        from these artefacts when it is first asked for, not by every run.
     """
 
     item_labels: np.ndarray | None = None

@@ -99,8 +99,8 @@ def to_working(inputs: CaptureInputs, max_pixels: int = DEFAULT_WORKING_PIXELS) 
 
 def to_upload_frame(output: PipelineOutput, inputs: CaptureInputs) -> PipelineOutput:
     """The result in the uploaded rgb's pixels (API.md: masks at rgb resolution, boxes in rgb
-    pixels): label images scaled up by nearest label, item boxes (pixel edges) scaled. The
-    overlay stays a picture at the working resolution. The same object when nothing was scaled."""
+    pixels): label images scaled up by nearest label, item boxes (pixel edges) and a bowl's
+    overlay levels scaled. The same object when nothing was scaled."""
     if inputs.upload_size is None:
         return output
     w, h = inputs.upload_size
@@ -114,6 +114,10 @@ def to_upload_frame(output: PipelineOutput, inputs: CaptureInputs) -> PipelineOu
         return tuple(float(v) * (sx if k % 2 == 0 else sy) for k, v in enumerate(b)) if len(b) == 4 else b
 
     a = output.artefacts
-    artefacts = dataclasses.replace(a, item_labels=up(a.item_labels), reference_labels=up(a.reference_labels))
+    scale = np.array([sx, sy])
+    levels = tuple((v, (np.asarray(p, dtype=np.float64) + 0.5) * scale - 0.5) for v, p in a.overlay_levels)
+    artefacts = dataclasses.replace(
+        a, item_labels=up(a.item_labels), reference_labels=up(a.reference_labels), overlay_levels=levels
+    )
     items = tuple(dataclasses.replace(i, box=box(i.box)) for i in output.items)
     return dataclasses.replace(output, items=items, artefacts=artefacts)

@@ -73,10 +73,16 @@ def test_results_come_back_in_the_uploaded_pixels():
         items=(ItemResult(mask_index=1, box=(x0, y0, x1, y1)),),
         reference={"type": "plate"},
         quality=Quality(valid_depth_fraction=None, stability=None),
-        artefacts=Artefacts(item_labels=work.masks, reference_labels=np.zeros_like(work.masks)),
+        artefacts=Artefacts(
+            item_labels=work.masks,
+            reference_labels=np.zeros_like(work.masks),
+            overlay_levels=((50.0, np.array([[99.5, 49.5], [0.0, 0.0]])),),  # a bowl's level, working pixels
+        ),
     )
     back = to_upload_frame(output, work)
     assert back.artefacts.item_labels.shape == (h, w) and back.artefacts.reference_labels.shape == (h, w)
+    # pixel centres at integers: u' = (u + 1/2) s - 1/2 with s = 4 here
+    np.testing.assert_allclose(back.artefacts.overlay_levels[0][1], [[399.5, 199.5], [1.5, 1.5]])
     assert (back.artefacts.item_labels == masks).mean() > 0.999
     np.testing.assert_allclose(back.items[0].box, (500, 1000, 900, 1400), atol=1e-9)
     assert (

@@ -277,6 +277,42 @@ def test_overlay_is_drawn_when_first_asked_for_then_kept(api, ids, device):
     assert again.content == first.content
 
 
+def _picture(response) -> np.ndarray:
+    assert response.status_code == 200 and response.headers["content-type"] == "image/png"
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(response.content, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def test_overlay_of_a_failed_run_is_the_photo_and_an_older_version_keeps_its_own(api, ids, device):
+    def broken(inputs):
+        raise RuntimeError("injected fault")
+
+    cap = capture_for(ids, seed=20)
+    with api.pipeline(broken):
+        cid = post(api, cap, device).json()["id"]
+    assert np.array_equal(_picture(api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device)), cap.rgb)
+    admin = api.token("admin")
+    assert api.client.post(f"/v1/captures/{cid}/reprocess", headers=admin).json()["status"] == "done"
+    drawn = _picture(api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device))
+    assert not np.array_equal(drawn, cap.rgb)  # version 2 measured the item and draws it
+    first = _picture(api.client.get(f"/v1/captures/{cid}/overlay.png?result_version=1", headers=device))
+    assert np.array_equal(first, cap.rgb)  # version 1 failed: its overlay is still the photo
+    assert_error(api.client.get(f"/v1/captures/{cid}/overlay.png?result_version=3", headers=device), 404)
+
+
+def test_an_overlay_another_request_kept_first_is_not_an_error(api, ids, device):
+    from server.overlays import _keep
+
+    cid = post(api, capture_for(ids, seed=21), device).json()["id"]
+    data = api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device).content
+    with api.app.state.session_factory() as s:
+        result = s.get(Capture, cid).current_result
+        _keep(s, api.app.state.blobs, result, data)  # the row exists: a unique-key conflict, not raised
+        n = s.scalar(
+            select(func.count()).where(ResultArtefact.result_id == result.id, ResultArtefact.kind == "overlay")
+        )
+    assert n == 1
+
+
 def test_overlay_draws_a_bowls_stored_volume_levels(api, ids, device):
     from server.overlays import levels_json
 
