@@ -8,7 +8,8 @@ only bound what is parsed at all.
 Values must be physically plausible, each refusal saying what is: text without control
 characters, captured_at not in the future beyond clock skew, gravity near 9.8 m/s^2, plates
 and bowls of dish size, intrinsics of a real camera (a field of view between FOV_DEG bounds,
-near-square pixels, the principal point inside the image), images no smaller than MIN_SIDE_PX.
+near-square pixels, the principal point within one image size of the image: a window cropped
+from a larger frame keeps the frame's), images no smaller than MIN_SIDE_PX.
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ The pipeline works on small arrays (3x3 scatter matrices, banded systems of a fe
 unknowns, 640x480 images), for which library threads cost more than they save, most of all on
 a busy machine: a 900-unknown banded solve takes 0.3 ms on one BLAS thread and tens of
 milliseconds on two that contend for the cores. Parallelism comes from processing captures
-concurrently instead.
+concurrently instead, and within one capture from OpenCV work run side by side
+(server.pipeline.parallel).
 """
 
 from __future__ import annotations

@@ -13,12 +13,14 @@ The network follows CenterNet for detection and CondInst for masks:
       per-peak dynamic mask head on [mask features, relative coordinates],
       each detection's class the channel of its peak (cfg.class_source = "peak") or the
       channel with the most heat pooled over its own mask ("mask"), its score the peak's,
-      class-aware Matrix NMS (SOLOv2) on the score, masks resized to (H, W),
-      boxes from the thresholded masks.
+      class-aware Matrix NMS (SOLOv2) on the score, masks on the mask features' grid
+      (or resized to (H, W): FoodSegExport(full_size_masks=True)), boxes from the
+      thresholded masks in input pixels.
 
 Outputs follow torchvision's Mask R-CNN export, with N = cfg.max_detections fixed:
     boxes (N, 4) x0 y0 x1 y1 input pixels, labels (N) int64 (0 = background),
-    scores (N) float32, masks (N, 1, H, W) float32 probabilities.
+    scores (N) float32, masks (N, 1, h2, w2) float32 probabilities (N, 1, H, W) with
+    full_size_masks; the caller resizes the ones it keeps.
 Low-score rows are kept; the caller thresholds.
 
 Class-agnostic head (cfg.head = "agnostic", the v4 model): the heatmap has one channel per

@@ -1,8 +1,9 @@
 """How many pipeline runs fit in this machine's memory at once.
 
 The budget is a fraction of the memory this process may use: the cgroup limit when one is set
-(a container), else the machine's physical memory. Runs are CPU-bound and single-threaded, so
-more runs than cores would only queue inside the process; the count is capped there.
+(a container), else the machine's physical memory. Runs are CPU-bound and mostly
+single-threaded (the segmenter and a capture's GrabCut re-cuts use a second core when one is
+free), so more runs than cores would only queue inside the process; the count is capped there.
 """
 
 from __future__ import annotations

@@ -386,7 +386,11 @@ def fill_from_clicks(inputs: FillInputs, refine: bool = True) -> FillResult:
     diagnostics = {"click_rms_px": sigma, "edges": False, "model": "table"}
     held = cand = refined = None
     if up is not None:
-        cand = _held_fit(t, K, rim, lev, pose, up, h)
+        try:
+            cand = _held_fit(t, K, rim, lev, pose, up, h)
+        except (DegenerateGeometry, InvalidInput) as exc:  # the table model stands on its own
+            diagnostics["held_fit"] = f"not fitted: {exc}"
+    if cand is not None:
         s2 = cand.sigma_px**2
         gain = (chi_px / s2 + chi_prior) - cand.chi2_px / s2
         diagnostics["held_chi2_gain"] = float(gain)

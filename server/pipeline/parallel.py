@@ -16,4 +16,5 @@ from concurrent.futures import ThreadPoolExecutor
 
 @functools.cache
 def pool() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1), thread_name_prefix="pipeline")
+    # The cores this process may run on (a container's affinity), not the host's.
+    return ThreadPoolExecutor(max_workers=max(2, len(os.sched_getaffinity(0))), thread_name_prefix="pipeline")

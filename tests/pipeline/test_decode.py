@@ -185,3 +185,15 @@ def test_decode_capture_requires_depth_intrinsics():
 def test_depth_png_round_trip(depth_mm):
     png = encode_depth_png16_mm(depth_mm / 1000.0)
     assert np.array_equal(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED), depth_mm)
+
+
+def test_a_principal_point_may_lie_outside_a_cropped_window_but_not_far_outside():
+    """A window read out of a larger sensor (FOODCAM's region of interest) keeps the frame's
+    principal point: accepted within one image size of the window, refused beyond."""
+    from core.metadata import IntrinsicsIn
+
+    IntrinsicsIn(fx=500.0, fy=500.0, cx=-300.0, cy=700.0).check_camera(640, 480, "rgb")
+    IntrinsicsIn(fx=500.0, fy=500.0, cx=1279.0, cy=-479.0).check_camera(640, 480, "rgb")
+    for cx, cy in ((-641.0, 240.0), (320.0, 961.0)):
+        with pytest.raises(ValueError, match="principal point"):
+            IntrinsicsIn(fx=500.0, fy=500.0, cx=cx, cy=cy).check_camera(640, 480, "rgb")
