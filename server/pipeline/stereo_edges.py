@@ -16,7 +16,9 @@ the pixels of its own region, started from its own side's disparity:
   that were matched are matched again (a hole there beside a raised item is an occlusion,
   whose match the right view does not hold), and one that does not converge is left
   unmatched, for the hole filling to decide; an item's pixel that does not converge keeps its
-  old state.
+  old state;
+- a region with no matched disparity within the search's reach of its band (a ring of
+  unmatched pixels around it) is left as the matcher gave it.
 
 The regions must be the left rectified image's: the masks of the colour camera mapped into
 it (a mask off by a pixel moves the step with it).
@@ -84,7 +86,12 @@ def refine_at_outlines(
         size = 2 * (band_px + SEARCH_REACH_PX) + 1
         lo = ndimage.grey_erosion(np.where(ok, cur, np.inf), size=size)
         hi = ndimage.grey_dilation(np.where(ok, cur, -np.inf), size=size)
-        start = _search(left[crop], right[y0:y1], x0, c_side, c_rim & np.isfinite(lo) & np.isfinite(hi), lo, hi)
+        searched = c_rim & np.isfinite(lo) & np.isfinite(hi)
+        if not searched.any():
+            # no matched disparity near the band (an occlusion or a specular ring wider than
+            # the reach): nothing to start from, so the matcher's result stands
+            continue
+        start = _search(left[crop], right[y0:y1], x0, c_side, searched, lo, hi)
         start = np.where(c_rim, start, np.where(valid[crop], np.nan_to_num(cur), 0.0))
         support = c_side & (c_rim | valid[crop])
         # the right image's columns a window of this side reaches (the whole width: disparities shift it)
@@ -119,13 +126,17 @@ def _search(
     left : (h, w) crop of the left image at columns x0..; right_rows : (h, W) the right
     image's same rows, whole; side, rim : (h, w) bool, the region's pixels and its band pixels;
     d_lo, d_hi : (h, w) the least and largest matched disparities around each pixel. Each rim
-    pixel searches every whole disparity from 2 below d_lo to 2 above d_hi, its cost the mean squared difference of the locally normalised images
-    over the window's pixels of its own side (WINDOW_PX square), and the parabola through the
-    best cost and its two neighbours gives the start of the sub-pixel refinement."""
+    pixel searches every whole disparity from 2 below d_lo to 2 above d_hi, its cost the mean
+    squared difference of the locally normalised images over the window's pixels of its own
+    side (WINDOW_PX square), and the parabola through the best cost and its two neighbours
+    gives the start of the sub-pixel refinement. The disparities are visited in turn, keeping
+    only the best cost so far and its neighbours: memory does not grow with the span."""
     L = normalise(left)
     R = normalise(right_rows)
     h, w = L.shape
     W = R.shape[1]
+    if not rim.any():
+        return np.zeros((h, w))
     lo = np.where(rim, np.floor(d_lo) - 2, 0)
     hi = np.where(rim, np.ceil(d_hi) + 2, 0)
     d_min, d_max = int(lo[rim].min()), int(hi[rim].max())
@@ -133,7 +144,12 @@ def _search(
     k = (WINDOW_PX, WINDOW_PX)
     count = cv2.boxFilter(sidef, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
     xs = np.arange(w)
-    costs = np.full((d_max - d_min + 1, h, w), np.inf, np.float32)
+    n = d_max - d_min + 1
+    best = np.zeros((h, w), np.int64)  # index of the first least cost, as argmin gives it
+    c1 = np.full((h, w), np.inf, np.float32)  # the least cost so far
+    c0 = np.full((h, w), np.inf, np.float32)  # the cost one disparity below it
+    c2 = np.full((h, w), np.inf, np.float32)  # the cost one above it
+    prev = np.full((h, w), np.inf, np.float32)
     for j, d in enumerate(range(d_min, d_max + 1)):
         cols = xs + x0 - d
         ok = (cols >= 0) & (cols < W)
@@ -144,15 +160,20 @@ def _search(
         with np.errstate(divide="ignore", invalid="ignore"):
             c = c / count
         inside = (d >= lo) & (d <= hi) & rim & np.isfinite(c)
-        costs[j] = np.where(inside, c, np.inf)
-    best = np.argmin(costs, axis=0)
-    jj = np.clip(best, 1, costs.shape[0] - 2)
-    c0 = np.take_along_axis(costs, (jj - 1)[None], 0)[0]
-    c1 = np.take_along_axis(costs, jj[None], 0)[0]
-    c2 = np.take_along_axis(costs, (jj + 1)[None], 0)[0]
+        c = np.where(inside, c, np.float32(np.inf)).astype(np.float32)
+        after = best == j - 1
+        c2[after] = c[after]
+        better = c < c1
+        best[better] = j
+        c1[better] = c[better]
+        c0[better] = prev[better]
+        c2[better] = np.inf
+        prev = c
+    # the parabola only where the best has both neighbours in the searched span
+    interior = (best >= 1) & (best <= n - 2)
     with np.errstate(divide="ignore", invalid="ignore"):
         den = c0 - 2 * c1 + c2
-        frac = np.where(np.isfinite(den) & (den > 0) & (best == jj), 0.5 * (c0 - c2) / den, 0.0)
+        frac = np.where(np.isfinite(den) & (den > 0) & interior, 0.5 * (c0 - c2) / den, 0.0)
     return d_min + best + np.clip(frac, -0.5, 0.5)
 
 
