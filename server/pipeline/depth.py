@@ -89,12 +89,26 @@ def depth_source(
     if inputs.stereo is not None:
         regions = None
         if masks and stereo_params.match_at_outlines:
-            si = inputs.stereo.intrinsics
-            fr = np.stack([area_fractions(m, si, inputs.rgb_intrinsics) for m in masks])
-            regions = np.where(fr.max(0) >= 0.5, np.argmax(fr, axis=0) + 1, 0)
+            regions = item_regions(masks, inputs.stereo.intrinsics, inputs.rgb_intrinsics)
         st = depth_from_stereo(inputs.stereo, stereo_params, regions=regions)
         return DepthMap(depth_m=st.depth_m, intrinsics=st.intrinsics, step_m=0.0, stereo=st)
     return None
+
+
+def item_regions(masks: list[np.ndarray], stereo: Intrinsics, rgb: Intrinsics) -> np.ndarray:
+    """(h, w) int at stereo resolution: k where item k (1-based) covers the largest share of
+    the pixel and at least half of it, 0 elsewhere (the first item wins a tie).
+
+    masks : the items' (H, W) bool masks at rgb resolution. A running maximum over the items,
+    so that memory does not grow with their number."""
+    best = np.zeros((stereo.height, stereo.width))
+    which = np.zeros((stereo.height, stereo.width), np.int64)
+    for k, m in enumerate(masks, start=1):
+        fr = area_fractions(m, stereo, rgb)
+        more = fr > best
+        best[more] = fr[more]
+        which[more] = k
+    return np.where(best >= 0.5, which, 0)
 
 
 @dataclass(frozen=True)

@@ -253,3 +253,26 @@ def test_disparities_at_an_outline_are_matched_on_their_own_side():
     assert np.median(err) < 0.1
     # the occluded columns are not given the box's disparity
     assert not np.any(ok[rows, 90:100] & (np.abs(out[rows, 90:100] - 20.0) < 1.0))
+
+
+def test_item_regions_are_the_items_largest_share_of_each_stereo_pixel():
+    # Overlapping masks at rgb resolution, mapped to a smaller stereo frame: the running
+    # maximum over the items gives what the stack of their shares gives (first item on a tie).
+    from server.pipeline.align import area_fractions
+    from server.pipeline.depth import item_regions
+
+    rgb = Intrinsics(fx=600.0, fy=600.0, cx=319.5, cy=239.5, width=640, height=480)
+    rng = np.random.default_rng(4)
+    masks = []
+    for _ in range(5):
+        m = np.zeros((480, 640), bool)
+        y, x = rng.integers(0, 400), rng.integers(0, 560)
+        m[y : y + rng.integers(20, 120), x : x + rng.integers(20, 120)] = True
+        masks.append(m)
+    masks.append(masks[0].copy())  # a tie with the first
+    masks.append(np.zeros((480, 640), bool))
+    fr = np.stack([area_fractions(m, K, rgb) for m in masks])
+    want = np.where(fr.max(0) >= 0.5, np.argmax(fr, axis=0) + 1, 0)
+    got = item_regions(masks, K, rgb)
+    assert got.shape == (K.height, K.width) and np.array_equal(got, want)
+    assert (got > 0).any() and not (got == 6).any()
