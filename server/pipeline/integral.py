@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from core.food_classes import GENERIC_FOOD
 from server.pipeline.footprint import Footprints
 from server.pipeline.heights import HeightField
 from server.pipeline.support import Plane, Support
@@ -45,7 +46,8 @@ from server.pipeline.support import Plane, Support
 @dataclass(frozen=True)
 class IntegralParams:
     """walled, spheres : the classes with those edge profiles (every other class is rounded;
-        an item without a label has its profile read from its depth, edge_gap_share);
+        an item without a label, or the generic "food", has its profile read from its depth,
+        edge_gap_share);
     rounded_gap_fill : share of the occluded gap behind a rounded edge that is food: for a
         circular edge profile seen at angle t from the vertical, the gap under the line of sight
         is (1/2) R^2 sin^3 t / cos t and the food in it tends to 2/3 of that as t -> 0."""
@@ -328,7 +330,7 @@ def integrate(
     else:
         above = item_px & np.isfinite(height) & (height >= band)
     share = None
-    if label is None:
+    if label is None or label == GENERIC_FOOD:  # "food": detected, not named, so no class shape either
         ab = plane_points(field.surface_m, support.rays, field.plane)
         share = edge_gap_share(height, ab, support.rays, field.plane, above)
     vol_px, area_px, gap_px = pixel_volumes(

@@ -13,7 +13,7 @@ volume_ml_sd combines, in quadrature:
 - the edge-position uncertainty of the boundary strip (a uniform error within a pixel);
 - the method's own error on noiseless depth (edge strips, the share of an occluded gap that is
   food, the reference under the item);
-- for an item without a label, whose edge profile is read from the depth, the share of the
+- for an item without a label (or the generic "food"), whose edge profile is read from the depth, the share of the
   occluded gap behind its edges that is food: the profile is read from three pixels at the
   contour, finer than any sensor resolves (a stereo matcher's window, a phone's smoothing),
   so the share is taken as unresolved between a wall's 0 and an edge along the line of
