@@ -17,9 +17,10 @@ participant's named items, in this order of evidence:
        segmenter merged touching foods) is split between them along the image's colour edges
        (watershed from the taps; source "point"). Then every tapped item's mask is re-cut
        around its tap (server.pipeline.tap_cut): a partial instance grows to the food's
-       colour edges, a portion's separate pieces join it, the other taps and the plates' rims
-       bound it, an instance nobody tapped that the cut covers for the most part is taken as
-       a fragment of it, and pixels two cuts claim are shared along colour edges;
+       colour edges, a portion's separate pieces join it, the other taps, the plates' rims
+       and the items named by a box (step 2) bound it, an instance nobody tapped that the cut
+       covers for the most part is taken as a fragment of it, and pixels two cuts claim are
+       shared along colour edges;
     2. an item with a box gets the instance that best fills the box (IoU of the mask's box with
        it >= 0.3), or else a mask cut from the box;
     3. the rest, together (Hungarian assignment on the class scores): an item naming a food
@@ -48,7 +49,7 @@ from scipy.optimize import linear_sum_assignment
 from core.food_classes import GENERIC_FOOD
 from server.pipeline.detections import Detection
 from server.pipeline.masks import mask_box
-from server.pipeline.tap_cut import cut_at_tap, grabcut, others_mask, rim_band, share_contested
+from server.pipeline.tap_cut import cut_at_tap, grabcut, others_mask, pixel_at, rim_band, share_contested
 
 Point = tuple[float, float]
 Box = tuple[float, float, float, float]
@@ -110,11 +111,19 @@ class Assignment:
 # ---------------------------------------------------------------------------- prompts
 
 
-def _check_point(point, w: int, h: int) -> tuple[int, int]:
+def _in_image(point, w: int, h: int) -> bool:
+    """Whether a point lies on a w x h image: pixel 0 starts at -0.5 (pixel centres are at
+    integers; a tap on the first column scaled to the working resolution can land there), and
+    the API accepts up to w, the last pixel's outer half."""
     x, y = (float(v) for v in point)
-    if not (0 <= x < w and 0 <= y < h):
+    return -0.5 <= x < w and -0.5 <= y < h
+
+
+def _check_point(point, w: int, h: int) -> tuple[int, int]:
+    if not _in_image(point, w, h):
+        x, y = (float(v) for v in point)
         raise ValueError(f"point ({x:g}, {y:g}) is outside the {w}x{h} image; give rgb pixel coordinates")
-    return int(x), int(y)
+    return pixel_at(point, (h, w))
 
 
 def _check_box(box, w: int, h: int) -> tuple[int, int, int, int]:
@@ -246,8 +255,9 @@ def split_between_taps(rgb: np.ndarray, mask: np.ndarray, points: Sequence[Point
     markers = np.where(mask, 0, 1).astype(np.int32)
     yy, xx = np.mgrid[0:h, 0:w]
     r = max(2, int(0.2 * np.sqrt(mask.sum() / max(len(points), 1) / np.pi)))
-    for k, (x, y) in enumerate(points):
-        markers[((xx - int(x)) ** 2 + (yy - int(y)) ** 2 <= r * r) & mask] = 2 + k
+    for k, p in enumerate(points):
+        x, y = pixel_at(p, mask.shape)
+        markers[((xx - x) ** 2 + (yy - y) ** 2 <= r * r) & mask] = 2 + k
     cv2.watershed(np.ascontiguousarray(rgb[..., ::-1]), markers)
     return [(markers == 2 + k) & mask for k in range(len(points))]
 
@@ -264,26 +274,30 @@ def _recut_tapped(
     references: Sequence[np.ndarray],
 ) -> None:
     """Each tapped item's mask (its instance, its share of a split one, or its prompt cut)
-    re-cut from the image around its tap (tap_cut.cut_at_tap). The other taps and the plates'
-    rims are background; the other tapped items' masks and the instances no item took are
-    contested ground. An untaken instance that the cuts cover for the most part is a fragment
-    of the tapped food and is taken with it; any other keeps its pixels (a food nobody named).
-    Pixels two cuts claim are shared along colour edges (tap_cut.share_contested). `result`
-    and `taken` are updated in place; masks stay exclusive."""
+    re-cut from the image around its tap (tap_cut.cut_at_tap). The other taps, the plates'
+    rims and the masks of the items already assigned otherwise (by a box) are background, and
+    the cuts never keep those items' pixels; the other tapped items' masks and the instances no
+    item took are contested ground. An untaken instance that the cuts cover for the most part
+    is a fragment of the tapped food and is taken with it; any other keeps its pixels (a food
+    nobody named). Pixels two cuts claim are shared along colour edges
+    (tap_cut.share_contested). `result` and `taken` are updated in place; masks stay exclusive."""
     tapped = [it for it in named if it.point is not None and it.index in result]
     if not tapped:
         return
     shape = rgb.shape[:2]
     free = [k for k in range(len(items)) if k not in taken]
     before = [result[it.index].detection.mask for it in tapped]
+    recut = {it.index for it in tapped}
+    fixed = [a.detection.mask for i, a in result.items() if i not in recut]  # another item's by the participant's word
+    fixed_any = np.logical_or.reduce(fixed) if fixed else np.zeros(shape, bool)
     rim = np.logical_or.reduce([rim_band(r) for r in references if np.asarray(r).any()] or [np.zeros(shape, bool)])
     cuts = []
     for i, it in enumerate(tapped):
         points = [o.point for o in named if o.point is not None and o.index != it.index]
         held = [m for j, m in enumerate(before) if j != i] + [items[k].mask for k in free]
         contested = np.logical_or.reduce(held) if held else np.zeros(shape, bool)
-        m = cut_at_tap(rgb, it.point, before[i], others_mask(shape, [], points), contested, rim)
-        cuts.append(before[i] if m is None else m)
+        m = cut_at_tap(rgb, it.point, before[i], others_mask(shape, fixed, points), contested, rim)
+        cuts.append((before[i] if m is None else m) & ~fixed_any)
     cut_any = np.logical_or.reduce(cuts)
     for k in free:
         inst = items[k].mask
@@ -314,9 +328,9 @@ def _tapped_instance(items: Sequence[Detection], point: Point, fingertip: float 
     if not items:
         return None
     h, w = items[0].mask.shape
-    x, y = int(point[0]), int(point[1])
-    if not (0 <= x < w and 0 <= y < h):
+    if not _in_image(point, w, h):
         return None
+    x, y = pixel_at(point, (h, w))
     at = [k for k, d in enumerate(items) if d.mask[y, x]]
     if not at:
         return None
@@ -335,8 +349,10 @@ def _tapped_instance(items: Sequence[Detection], point: Point, fingertip: float 
 
 
 def _holds(mask: np.ndarray, point: Point) -> bool:
-    x, y = int(point[0]), int(point[1])
-    return 0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and bool(mask[y, x])
+    if not _in_image(point, mask.shape[1], mask.shape[0]):
+        return False
+    x, y = pixel_at(point, mask.shape)
+    return bool(mask[y, x])
 
 
 def _recapture(item: NamedItem, why: str) -> str:
@@ -397,10 +413,11 @@ def assign_named_items(
         return True
 
     # 1-2: prompts; an instance holding several items' taps is split between them first
+    items = list(items)
+    on = [None if it.point is None else _tapped_instance(items, it.point) for it in named]  # each tap's instance
     if rgb is not None:
-        items = list(items)
         for k, d in enumerate(items):
-            tapped = [it for it in named if it.point is not None and _tapped_instance(items, it.point) == k]
+            tapped = [it for it, hit in zip(named, on) if it.point is not None and hit == k]
             if len(tapped) > 1:
                 parts = split_between_taps(rgb, d.mask, [it.point for it in tapped])
                 for it, part in zip(tapped, parts):
@@ -408,16 +425,14 @@ def assign_named_items(
                         split = Detection(label=d.label, score=d.score, box=mask_box(part), mask=part)
                         result[it.index] = Assigned(it, split, k, "point", 1.0)
                 taken.add(k)
-    for item in named:
+    for item, hit in zip(named, on):
         if item.index in result:
             continue
         if item.point is None and item.box is None:
             continue
         if item.point is not None and shape is not None:
-            x, y = int(item.point[0]), int(item.point[1])
-            if not (0 <= x < shape[1] and 0 <= y < shape[0]):
+            if not _in_image(item.point, shape[1], shape[0]):
                 raise ValueError(f"item {item.index}: point {item.point} is outside the {shape[1]}x{shape[0]} image")
-            hit = _tapped_instance(items, item.point)
             if hit is not None and hit not in taken:
                 taken.add(hit)
                 result[item.index] = Assigned(item, items[hit], hit, "point", 1.0)

@@ -33,10 +33,20 @@ import numpy as np
 Point = tuple[float, float]
 
 
+def pixel_at(point: Point, shape: tuple[int, ...]) -> tuple[int, int]:
+    """(column, row) of the pixel holding point (x, y) in an image of shape (H, W, ...): pixel
+    centres sit at integer coordinates (core.camera), so pixel u covers [u - 0.5, u + 0.5) and
+    the point is in pixel floor(x + 0.5). A point on the image's outer half pixel (the API
+    accepts x < W) is on the edge pixel."""
+    h, w = shape[:2]
+    u, v = int(np.floor(float(point[0]) + 0.5)), int(np.floor(float(point[1]) + 0.5))
+    return min(max(u, 0), w - 1), min(max(v, 0), h - 1)
+
+
 def disc(shape: tuple[int, int], point: Point, radius_px: float) -> np.ndarray:
-    """(H, W) bool disc of radius_px around point (x, y)."""
+    """(H, W) bool disc of radius_px around the pixel holding point (x, y)."""
     out = np.zeros(shape, np.uint8)
-    cv2.circle(out, (int(point[0]), int(point[1])), max(1, int(round(radius_px))), 1, -1)
+    cv2.circle(out, pixel_at(point, shape), max(1, int(round(radius_px))), 1, -1)
     return out.astype(bool)
 
 
@@ -120,7 +130,7 @@ def cut_at_tap(
     rgb = np.asarray(rgb)
     guess = np.asarray(guess, bool)
     h, w = guess.shape
-    x, y = int(point[0]), int(point[1])
+    x, y = pixel_at(point, guess.shape)
     area = int(np.count_nonzero(guess))
     if area < min_area_px:
         return None

@@ -128,3 +128,21 @@ def test_one_instance_holding_two_taps_is_split_between_them():
     assert iou(got[0].detection.mask, left) > 0.9
     assert iou(got[1].detection.mask, right) > 0.9
     assert not (got[0].detection.mask & got[1].detection.mask).any()
+
+
+def test_a_tap_picks_the_instance_under_the_pixel_holding_it():
+    # two instances meeting between columns 159 and 160: a tap at x = 159.6 is in pixel 160
+    # (its centre is nearest), so on the right one, whether by mask or by probability map
+    img, _, _ = scene(np.random.default_rng(4))
+    h, w = img.shape[:2]
+    cols = np.mgrid[0:h, 0:w][1]
+    block = disc(h, w, 160, 120, 40)
+    left, right = block & (cols < 160), block & (cols >= 160)
+    a = assign_named_items(
+        [NamedItem(0, None, "pear", point=(159.6, 120.0))],
+        [det(GENERIC_FOOD, 0.8, left), det(GENERIC_FOOD, 0.8, right)],
+    )
+    assert a.assigned[0].detection_index == 1
+    probs = np.stack([left.astype(np.float32), right.astype(np.float32)])
+    assert np.array_equal(mask_from_prompt(img, point=(159.6, 120.0), probabilities=probs), right)
+    assert np.array_equal(mask_from_prompt(img, point=(159.4, 120.0), probabilities=probs), left)

@@ -8,7 +8,7 @@ import numpy as np
 from server.pipeline.detections import Detection
 from server.pipeline.masks import mask_box
 from server.pipeline.prompts import NamedItem, assign_named_items
-from server.pipeline.tap_cut import cut_at_tap, half_covered, rim_band, share_contested
+from server.pipeline.tap_cut import cut_at_tap, half_covered, pixel_at, rim_band, share_contested
 
 
 def disc(h, w, cx, cy, r):
@@ -145,3 +145,27 @@ def test_a_stray_blob_of_a_neighbours_mask_under_the_tap_does_not_take_the_tap()
     got = {x.item.index: x for x in assign_named_items(named, items, None, img).assigned}
     assert got[0].detection_index == 0 and iou(got[0].detection.mask, a) >= 0.93
     assert iou(got[1].detection.mask, b) >= 0.93
+
+
+def test_a_cut_does_not_take_a_neighbour_named_by_its_box():
+    # the scene of the neighbour-tap test, the right disc named by its box instead of a tap:
+    # its instance is that item's, so the tapped item's re-cut must stop at it (no pixel, and
+    # so no volume or nutrient, counted for both)
+    rng = np.random.default_rng(2)
+    h, w = 240, 320
+    left, right = disc(h, w, 130, 120, 26), disc(h, w, 186, 120, 26)
+    img = render(h, w, [(left, (180, 120, 50)), (right, (180, 120, 50))], rng)
+    partial = left & ~disc(h, w, 110, 120, 16)
+    items = [Detection("food", 0.5, mask_box(partial), partial), Detection("food", 0.6, mask_box(right), right)]
+    named = [NamedItem(0, None, "a", point=(130, 120)), NamedItem(1, None, "b", box=mask_box(right))]
+    got = {x.item.index: x for x in assign_named_items(named, items, None, img).assigned}
+    assert got[0].source == "point" and got[1].source == "box"
+    assert not (got[0].detection.mask & got[1].detection.mask).any()
+    assert iou(got[0].detection.mask, left) >= 0.9 and np.array_equal(got[1].detection.mask, right)
+
+
+def test_a_tap_is_in_the_pixel_whose_centre_is_nearest():
+    # pixel centres at integers (core.camera): pixel u covers [u - 0.5, u + 0.5)
+    assert pixel_at((10.6, 5.2), (20, 30)) == (11, 5)
+    assert pixel_at((10.4, 5.5), (20, 30)) == (10, 6)
+    assert pixel_at((-0.3, 19.7), (20, 30)) == (0, 19)  # the image's outer half pixels: its edge pixels
