@@ -343,7 +343,7 @@ class OnnxSegmenter:
             prob = masks[i]
             resized = prob.shape != (h, w)
             if resized:  # a model that gives masks on a coarser grid (the shipped one) or at its fixed size
-                prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
+                prob = upsample_probabilities(prob, (h, w))
             mask = prob >= self.mask_threshold
             area = int(np.count_nonzero(mask))
             if area < max(self.min_area_px, 1):
@@ -417,6 +417,21 @@ class OnnxSegmenter:
                     best = dataclasses.replace(lead, label=max(likely)[1])
                     log.debug("hint changed %s to %s (p %.2f)", lead.label, best.label, max(likely)[0])
         return Detection(label=best.label, score=best.score, box=lead.box, mask=lead.mask)
+
+
+_LOGIT_CLIP = 1e-7  # float32 sigmoid reaches exactly 0 or 1 beyond about +-16.6
+
+
+def upsample_probabilities(prob: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(h, w) float32 mask probabilities -> (H, W), interpolated bilinearly as logits: what a
+    graph that upsamples its mask logits before the sigmoid (torchvision's, FoodSeg v4) gives,
+    so a model that leaves the resize to the caller gets the same masks. Interpolating the
+    probabilities instead widens every edge's soft band, which moves the 0.1 and 0.95 levels
+    the edge re-cut is seeded from."""
+    p = np.clip(prob.astype(np.float32), _LOGIT_CLIP, 1.0 - _LOGIT_CLIP)
+    logit = np.log(p / (1.0 - p))
+    up = cv2.resize(logit, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+    return 1.0 / (1.0 + cv2.exp(-up))
 
 
 def _internal_size(text: str | None) -> tuple[int, int] | None:

@@ -412,3 +412,18 @@ def test_reference_masks_become_whole_outlines(tmp_path):
     assert abs(int(ref.sum()) - int(plate.sum())) <= 0.02 * plate.sum() and ref[60, 80]
     raw = OnnxSegmenter(path, score_threshold=0.5, min_area_px=0, refine_iterations=0, reference_outline=False)
     assert not raw.segment(rgb_image()).references[0].mask[60, 80]
+
+
+def test_masks_from_a_coarser_grid_are_upsampled_as_logits():
+    """A model that leaves the masks' resize to the caller gets what a graph that upsamples its
+    logits before the sigmoid gives (torchvision's, FoodSeg v4), not softer edges."""
+    import torch
+    import torch.nn.functional as F
+
+    from server.pipeline.segment import upsample_probabilities
+
+    logits = torch.from_numpy(np.random.default_rng(2).normal(0.0, 4.0, (1, 1, 24, 32)).astype(np.float32))
+    graph = torch.sigmoid(F.interpolate(logits, size=(96, 128), mode="bilinear", align_corners=False))[0, 0].numpy()
+    got = upsample_probabilities(torch.sigmoid(logits)[0, 0].numpy(), (96, 128))
+    assert got.shape == (96, 128) and got.dtype == np.float32
+    np.testing.assert_allclose(got, graph, atol=1e-3)  # float32 probabilities near 0 and 1 hold their logits coarsely
