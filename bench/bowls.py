@@ -192,9 +192,38 @@ def _summary(label: str, rel: list[float], pts: list[float], z: list[float] | No
     print(line)
 
 
+LIQUID_METHODS = (
+    ("depth", fill_from_depth, True),
+    ("clicked points", lambda x: fill_from_clicks(x, refine=False), False),
+    ("clicked + image edges", fill_from_clicks, False),
+    ("area_ratio", fill_from_area_ratio, False),
+)
+
+
+def _measure_liquid(bc, T: BowlTemplate, res: dict):
+    """One liquid capture by every method, its errors appended to res[method] (relative %,
+    points of capacity, |error| / sd); a refusal counts as an infinite error. Returns the
+    clicked-points result (None if refused)."""
+    truth = bc.truth["fill_volume_ml"]
+    clicked = None
+    for key, fn, depth in LIQUID_METHODS:
+        rel, pts, z = res[key]
+        try:
+            r = fn(_inputs(bc, T, "liquid", depth))
+        except FoodvolError:
+            rel.append(np.inf)
+            pts.append(np.inf)
+            continue
+        rel.append(_pct(r.fill_volume_ml, truth))
+        pts.append(100.0 * (r.fill_volume_ml - truth) / T.capacity_ml)
+        z.append(abs(r.fill_volume_ml - truth) / max(r.fill_volume_ml_sd, 1e-9))
+        clicked = r if key == "clicked points" else clicked
+    return clicked
+
+
 def fill(rng: np.random.Generator, per_bowl: int) -> None:
     print(f"\n== fill: {per_bowl} liquid capture(s) per bowl at levels over 20-90 % of depth, tilt 0-25 deg")
-    res = {k: ([], [], []) for k in ("depth", "clicked points", "clicked + image edges", "area_ratio")}
+    res = {k: ([], [], []) for k, _, _ in LIQUID_METHODS}
     t0 = time.perf_counter()
     for i in range(1, len(TABLE1) + 1):
         b = table1_bowl(i)
@@ -203,22 +232,7 @@ def fill(rng: np.random.Generator, per_bowl: int) -> None:
         for share in shares:
             food = str(rng.choice(["soup", "tea"]))
             bc = bowl_capture(rng, b, food, float(share), float(rng.uniform(0, 25)))
-            truth = bc.truth["fill_volume_ml"]
-            for key, fn, depth in (
-                ("depth", fill_from_depth, True),
-                ("clicked points", lambda x: fill_from_clicks(x, refine=False), False),
-                ("clicked + image edges", fill_from_clicks, False),
-                ("area_ratio", fill_from_area_ratio, False),
-            ):
-                rel, pts, z = res[key]
-                try:
-                    r = fn(_inputs(bc, T, "liquid", depth))
-                    rel.append(_pct(r.fill_volume_ml, truth))
-                    pts.append(100.0 * (r.fill_volume_ml - truth) / T.capacity_ml)
-                    z.append(abs(r.fill_volume_ml - truth) / max(r.fill_volume_ml_sd, 1e-9))
-                except FoodvolError:
-                    rel.append(np.inf)
-                    pts.append(np.inf)
+            _measure_liquid(bc, T, res)
     print(f"({time.perf_counter() - t0:.0f} s)")
     for key, (rel, pts, z) in res.items():
         _summary(f"liquids, {key}", rel, pts, z)
@@ -229,7 +243,7 @@ def fill_held(rng: np.random.Generator, per_bowl: int) -> None:
         f"\n== fill, hand-held: {per_bowl} liquid capture(s) per bowl, axis 0-20 deg from gravity (at most 0.9 x "
         "the tilt that spills), level 20-90 % of depth on the axis, camera tilt 0-25 deg"
     )
-    res = {k: ([], [], []) for k in ("depth", "clicked points", "clicked + image edges", "area_ratio")}
+    res = {k: ([], [], []) for k, _, _ in LIQUID_METHODS}
     held, n = 0, 0
     t0 = time.perf_counter()
     for i in range(1, len(TABLE1) + 1):
@@ -240,25 +254,10 @@ def fill_held(rng: np.random.Generator, per_bowl: int) -> None:
             food = str(rng.choice(["soup", "tea"]))
             hand = float(rng.uniform(0, min(20.0, 0.9 * max_hand_tilt_deg(b))))
             bc = bowl_capture(rng, b, food, float(share), float(rng.uniform(0, 25)), hand_tilt_deg=hand)
-            truth = bc.truth["fill_volume_ml"]
-            for key, fn, depth in (
-                ("depth", fill_from_depth, True),
-                ("clicked points", lambda x: fill_from_clicks(x, refine=False), False),
-                ("clicked + image edges", fill_from_clicks, False),
-                ("area_ratio", fill_from_area_ratio, False),
-            ):
-                rel, pts, z = res[key]
-                try:
-                    r = fn(_inputs(bc, T, "liquid", depth))
-                    rel.append(_pct(r.fill_volume_ml, truth))
-                    pts.append(100.0 * (r.fill_volume_ml - truth) / T.capacity_ml)
-                    z.append(abs(r.fill_volume_ml - truth) / max(r.fill_volume_ml_sd, 1e-9))
-                    if key == "clicked points":
-                        held += r.diagnostics.get("model") == "held"
-                        n += 1
-                except FoodvolError:
-                    rel.append(np.inf)
-                    pts.append(np.inf)
+            clicked = _measure_liquid(bc, T, res)
+            if clicked is not None:
+                held += clicked.diagnostics.get("model") == "held"
+                n += 1
     print(f"({time.perf_counter() - t0:.0f} s; clicked points took the held model on {held} of {n})")
     for key, (rel, pts, z) in res.items():
         _summary(f"held liquids, {key}", rel, pts, z)

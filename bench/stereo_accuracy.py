@@ -44,26 +44,31 @@ from server.pipeline.stereo import StereoParams
 DEVICE_PATTERN_SEED = 424242  # one projector per rig, as one device is one pattern
 
 
+def trial_capture(rig: StereoRig, tr: F.Trial, yaw: float, models: dict):
+    """The stereo capture of one Table-4 trial on `rig` (masks supplied); `models` caches the
+    food models by (label, seed)."""
+    key = (tr.label, tr.model_seed)
+    if key not in models:
+        models[key] = F.model(tr.label, tr.model_seed)
+    scale = rig.height_m / FOODCAM.height_m  # the same viewing angles on every rig
+    sim = F.tray_scene(models[key], np.random.default_rng(tr.scene_seed))
+    return make_stereo_capture(
+        np.random.default_rng(tr.noise_seed),
+        sim=sim,
+        with_masks=True,
+        rig=rig,
+        offset_m=(tr.offset_m[0] * scale, tr.offset_m[1] * scale),
+        yaw_rad=yaw,
+        pattern_seed=DEVICE_PATTERN_SEED,
+        texture_seed=tr.scene_seed,
+    )
+
+
 def run(rig: StereoRig, layout: list[F.Trial], yaw: float, fills: tuple[str, ...], with_labels: bool) -> dict:
     rows: dict[str, list[dict]] = defaultdict(list)
     models: dict[tuple[str, int], F.FoodModel] = {}
-    scale = rig.height_m / FOODCAM.height_m  # the same viewing angles on every rig
     for tr in tqdm(layout, desc=rig.name, file=sys.stderr, leave=False):
-        key = (tr.label, tr.model_seed)
-        if key not in models:
-            models[key] = F.model(tr.label, tr.model_seed)
-        fm = models[key]
-        sim = F.tray_scene(fm, np.random.default_rng(tr.scene_seed))
-        cap = make_stereo_capture(
-            np.random.default_rng(tr.noise_seed),
-            sim=sim,
-            with_masks=True,
-            rig=rig,
-            offset_m=(tr.offset_m[0] * scale, tr.offset_m[1] * scale),
-            yaw_rad=yaw,
-            pattern_seed=DEVICE_PATTERN_SEED,
-            texture_seed=tr.scene_seed,
-        )
+        cap = trial_capture(rig, tr, yaw, models)
         inputs = cap.to_inputs()
         item = cap.truth["items"][0]
         mask = inputs.masks == item["mask_index"]

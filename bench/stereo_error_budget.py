@@ -31,10 +31,9 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from bench.machine import describe
-from bench.stereo_accuracy import DEVICE_PATTERN_SEED
+from bench.stereo_accuracy import trial_capture
 from client_sim import foodcam_models as F
 from client_sim.ir_camera import FOODCAM, PHONE
-from client_sim.stereo import make_stereo_capture
 from server.pipeline.depth import depth_source
 from server.pipeline.inputs import Reference
 from server.pipeline.run import measure_scene
@@ -43,21 +42,7 @@ RIM_PX = 3
 
 
 def measure(rig, tr, yaw: float, models: dict) -> dict:
-    key = (tr.label, tr.model_seed)
-    if key not in models:
-        models[key] = F.model(tr.label, tr.model_seed)
-    scale = rig.height_m / FOODCAM.height_m
-    sim = F.tray_scene(models[key], np.random.default_rng(tr.scene_seed))
-    cap = make_stereo_capture(
-        np.random.default_rng(tr.noise_seed),
-        sim=sim,
-        with_masks=True,
-        rig=rig,
-        offset_m=(tr.offset_m[0] * scale, tr.offset_m[1] * scale),
-        yaw_rad=yaw,
-        pattern_seed=DEVICE_PATTERN_SEED,
-        texture_seed=tr.scene_seed,
-    )
+    cap = trial_capture(rig, tr, yaw, models)
     inp = cap.to_inputs()
     item = cap.truth["items"][0]
     truth = item["volume_ml"]

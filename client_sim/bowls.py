@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from client_sim.render import Pose
-from client_sim.scene import M3_PER_ML, Bowl
+from client_sim.scene import M3_PER_ML, NDB_NUMBERS, Bowl
 from core.camera import Intrinsics
 
 RULER_WIDTH_M = 0.019
@@ -337,6 +337,21 @@ def _clicks(rng, scene, pose: Pose, K: Intrinsics, pts: np.ndarray, n: int, nois
     return np.column_stack([u[pick], v[pick]]) + rng.normal(0.0, noise_px, (len(pick), 2))
 
 
+def _fill_item(food: str, vol_m3: float, level_m: float, bowl: Bowl) -> dict:
+    """The truth item of a bowl's food: vol_m3 of it, its level level_m above the bowl's floor."""
+    return {
+        "label": food,
+        "ndb_number": NDB_NUMBERS[food],
+        "volume_ml": vol_m3 / M3_PER_ML,
+        "envelope_volume_ml": vol_m3 / M3_PER_ML,
+        "mask_index": 1,
+        "pieces": 1,
+        "shape": "bowl_fill",
+        "fill_height_mm": level_m * 1e3,
+        "fullness": vol_m3 / bowl.capacity_m3,
+    }
+
+
 def bowl_capture(
     rng: np.random.Generator,
     bowl: Bowl,
@@ -379,7 +394,7 @@ def bowl_capture(
     from client_sim.generate import capture_from_scene, sample_intrinsics
     from client_sim.geometry import Disc, Scene
     from client_sim.render import sample_pose
-    from client_sim.scene import NDB_NUMBERS, SimScene, bowl_food
+    from client_sim.scene import SimScene, bowl_food
 
     if food is not None and food not in LIQUIDS + HEAPED:
         raise ValueError(f"food must be one of {LIQUIDS + HEAPED} or None, got {food!r}")
@@ -402,19 +417,7 @@ def bowl_capture(
         fprims, vol, level = bowl_food(rng, food, bowl, 0.0, 0.0, 1, add, level=level)
         heap = vol - bowl.volume_to(level)
         prims += fprims + bowl.primitives(0.0, 0.0, 100, bmat, level=level)
-        items.append(
-            {
-                "label": food,
-                "ndb_number": NDB_NUMBERS[food],
-                "volume_ml": vol / M3_PER_ML,
-                "envelope_volume_ml": vol / M3_PER_ML,
-                "mask_index": 1,
-                "pieces": 1,
-                "shape": "bowl_fill",
-                "fill_height_mm": level * 1e3,
-                "fullness": vol / bowl.capacity_m3,
-            }
-        )
+        items.append(_fill_item(food, vol, level, bowl))
     sim = SimScene(
         Scene(prims, materials),
         items,
@@ -542,7 +545,7 @@ def held_bowl_capture(
     from client_sim.generate import capture_from_scene, sample_intrinsics
     from client_sim.geometry import ClippedLevel, Disc, Moved, Scene
     from client_sim.render import sample_pose
-    from client_sim.scene import NDB_NUMBERS, SimScene
+    from client_sim.scene import SimScene
 
     if food is not None and food not in LIQUIDS:
         raise ValueError(f"a hand-held bowl holds a liquid {LIQUIDS} or nothing, got {food!r}")
@@ -590,19 +593,7 @@ def held_bowl_capture(
                 hi=centre_w + ext,
             )
         )
-        items.append(
-            {
-                "label": food,
-                "ndb_number": NDB_NUMBERS[food],
-                "volume_ml": vol / M3_PER_ML,
-                "envelope_volume_ml": vol / M3_PER_ML,
-                "mask_index": 1,
-                "pieces": 1,
-                "shape": "bowl_fill",
-                "fill_height_mm": z0 * 1e3,
-                "fullness": vol / bowl.capacity_m3,
-            }
-        )
+        items.append(_fill_item(food, vol, z0, bowl))
     centre = to_world(np.zeros((1, 3)))[0]
     sim = SimScene(
         Scene(prims, materials),

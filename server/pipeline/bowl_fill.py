@@ -532,20 +532,17 @@ def _rim_edges_near(inputs: FillInputs, pose: BowlPose) -> np.ndarray | None:
 def _edges_near(inputs: FillInputs, pose: BowlPose, level_mm: float) -> tuple[np.ndarray, np.ndarray] | None:
     """Rim and level edge points in the rgb near the circles the clicks gave (bowl_rim), or None
     when the rim's edge is not found along most of its circle."""
-    from server.pipeline.bowl_rim import level_edge_points, rim_edge_points
+    from server.pipeline.bowl_rim import level_edge_points
 
-    t, K = inputs.template, inputs.rgb_intrinsics
-    rim = rim_edge_points(inputs.rgb, K, pose, t.rim_radius_mm, t.depth_mm)
+    rim = _rim_edges_near(inputs, pose)
     if rim is None:
         return None
+    t, K = inputs.template, inputs.rgb_intrinsics
     c_rim = projected_conic(K, pose.circle_centre(t.depth_mm), pose.axis, t.rim_radius_mm)
-    on = np.abs(sampson_px(c_rim, rim.inner_px)) < 2.0
-    if on.sum() < 0.6 * 360:  # the edge found is not this rim's along most of it
-        return None
     lev = level_edge_points(inputs.rgb, K, pose, t, level_mm, 3.0, c_rim, inputs.food_mask)
     if lev is None:
         return None
-    return rim.inner_px[on], lev[0]
+    return rim, lev[0]
 
 
 # ----------------------------------------------------------------------------- food area ratio

@@ -112,49 +112,38 @@ def _frustum_bowl() -> Bowl:
     return Bowl(np.array([[0.0, 0.0], [0.030, 0.0], [0.065, 0.050]]), 0.008, 0.005)
 
 
+def _rgbd_inputs(bc, kind: str = "liquid") -> FillInputs:
+    """A simulated capture of the frustum bowl T with its depth, as the server gives it."""
+    cap = bc.capture
+    ci = cap.to_inputs()
+    return FillInputs(
+        T,
+        cap.rgb_intrinsics,
+        rgb=cap.rgb,
+        depth_m=ci.depth_m,
+        depth_intrinsics=cap.depth_intrinsics,
+        confidence=ci.confidence,
+        gravity=tuple(cap.metadata.gravity),
+        food_mask=bc.food_mask,
+        kind=kind,
+    )
+
+
 @pytest.mark.parametrize("seed, food, share, tilt", [(1, "soup", 0.5, 10.0), (5, "tea", 0.3, 22.0)])
 def test_rgbd_capture_of_a_liquid(seed, food, share, tilt):
     """Typical captures; how often a rim with little contrast misleads the fit is bench.bowls'."""
     bc = bowl_capture(np.random.default_rng(seed), _frustum_bowl(), food, share, tilt)
-    cap = bc.capture
-    ci = cap.to_inputs()
-    res = measure_fill(
-        FillInputs(
-            T,
-            cap.rgb_intrinsics,
-            rgb=cap.rgb,
-            depth_m=ci.depth_m,
-            depth_intrinsics=cap.depth_intrinsics,
-            confidence=ci.confidence,
-            gravity=tuple(cap.metadata.gravity),
-            food_mask=bc.food_mask,
-            kind="liquid",
-        )
-    )
+    res = measure_fill(_rgbd_inputs(bc))
     truth = frustum_ml(share * 50.0)
     assert bc.truth["fill_volume_ml"] == pytest.approx(truth, rel=1e-9)
     # the issue's target (3 %) on one capture; the bench measures the median over many
     assert res.method == "depth" and res.fill_volume_ml == pytest.approx(truth, rel=0.03)
-    assert res.depth_scale == pytest.approx(cap.truth["scene"]["depth_scale_factor"], abs=0.01)
+    assert res.depth_scale == pytest.approx(bc.capture.truth["scene"]["depth_scale_factor"], abs=0.01)
 
 
 def test_rgbd_capture_of_a_heap_counts_its_dome():
     bc = bowl_capture(np.random.default_rng(3), _frustum_bowl(), "oatmeal", 0.35, 12.0)
-    cap = bc.capture
-    ci = cap.to_inputs()
-    res = measure_fill(
-        FillInputs(
-            T,
-            cap.rgb_intrinsics,
-            rgb=cap.rgb,
-            depth_m=ci.depth_m,
-            depth_intrinsics=cap.depth_intrinsics,
-            confidence=ci.confidence,
-            gravity=tuple(cap.metadata.gravity),
-            food_mask=bc.food_mask,
-            kind="solid",
-        )
-    )
+    res = measure_fill(_rgbd_inputs(bc, "solid"))
     level_only = frustum_ml(0.35 * 50.0)
     assert bc.truth["heap_ml"] > 0.2 * level_only  # a real dome
     # the dome is integrated from 160x90 depth: 8 % covers its noise and the hidden back side,
@@ -223,21 +212,7 @@ def test_a_simulated_held_rgbd_capture(seed, hand):
     """A held bowl with ARCore-like depth: recognised as held (the table lies far below it),
     placed by its rim in the rgb, the level normal to gravity from its curve against the wall."""
     bc = bowl_capture(np.random.default_rng(seed), _frustum_bowl(), "soup", 0.45, 12.0, hand_tilt_deg=hand)
-    cap = bc.capture
-    ci = cap.to_inputs()
-    res = measure_fill(
-        FillInputs(
-            T,
-            cap.rgb_intrinsics,
-            rgb=cap.rgb,
-            depth_m=ci.depth_m,
-            depth_intrinsics=cap.depth_intrinsics,
-            confidence=ci.confidence,
-            gravity=tuple(cap.metadata.gravity),
-            food_mask=bc.food_mask,
-            kind="liquid",
-        )
-    )
+    res = measure_fill(_rgbd_inputs(bc))
     assert res.method == "depth" and res.diagnostics["model"] == "held"
     # the issue's target (3 %) on one capture; how often the rim or the curve is missed is the bench's
     assert res.fill_volume_ml == pytest.approx(bc.truth["fill_volume_ml"], rel=0.03)
