@@ -6,6 +6,9 @@
                     fsynced and renamed into place, so a blob is whole or absent
     S3BlobStore     an S3-compatible bucket (server/s3blobs.py)
 
+`put_many` writes several blobs side by side: each is still fsynced before it counts, but the
+file system commits concurrent fsyncs together, so a capture's parts cost about one.
+
 Writing the same bytes twice is harmless (concurrent identical uploads share one blob) and
 refreshes the blob's time, so the sweep never takes a blob an upload in flight relies on.
 Reads verify the hash, so silent corruption is an error, never a wrong measurement.
@@ -16,12 +19,14 @@ before storing: a photo of a meal must not carry where it was taken.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import struct
 import tempfile
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -45,12 +50,24 @@ def check_digest(sha256: str) -> str:
     return sha256
 
 
+@functools.cache
+def _writers() -> ThreadPoolExecutor:
+    # Threads that wait on the disk or the network, not on the cores.
+    return ThreadPoolExecutor(max_workers=8, thread_name_prefix="blob-put")
+
+
 class BlobStore(ABC):
     """Where capture parts and result artefacts live, named by their SHA-256."""
 
     @abstractmethod
     def put(self, data: bytes) -> str:
         """Store bytes whole (never a partial blob visible); return their SHA-256 (hex)."""
+
+    def put_many(self, datas: Sequence[bytes]) -> list[str]:
+        """`put` of each, side by side; the digests in order. Returns once every blob is stored."""
+        if len(datas) < 2:
+            return [self.put(data) for data in datas]
+        return list(_writers().map(self.put, datas))
 
     @abstractmethod
     def get(self, sha256: str) -> bytes:

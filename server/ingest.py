@@ -218,9 +218,9 @@ def ingest_capture(
         updated_at=now,
     )
     stored = {name: strip_metadata(parts[name]) for name in PARTS if name in parts}  # may raise: before any write
-    for name, data in stored.items():
+    for (name, data), sha in zip(stored.items(), blobs.put_many(list(stored.values()))):
         capture.blobs.append(
-            CaptureBlob(kind=name, sha256=blobs.put(data), size_bytes=len(data), content_type=content_type_of(data))
+            CaptureBlob(kind=name, sha256=sha, size_bytes=len(data), content_type=content_type_of(data))
         )
     session.add(capture)
     try:

@@ -352,7 +352,9 @@ class Processor:
     def _store_success(self, capture_pk: str, run: str, output: PipelineOutput, timings: dict[str, float]) -> bool:
         """Store the run's result if it still holds the lease; False if it lost it."""
         t0 = time.perf_counter()
-        stored = {kind: (self.blobs.put(data), len(data)) for kind, data in encode_artefacts(output).items()}
+        encoded = encode_artefacts(output)
+        shas = self.blobs.put_many(list(encoded.values()))
+        stored = {kind: (sha, len(data)) for (kind, data), sha in zip(encoded.items(), shas)}
         with self.session_factory() as session:
             capture = self._hold(session, capture_pk, run)
             if capture is None:

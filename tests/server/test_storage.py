@@ -31,6 +31,16 @@ def test_blob_round_trip_and_verification(tmp_path):
         store.get(sha)
 
 
+def test_put_many_stores_each_blob_and_keeps_the_order(tmp_path):
+    store = LocalBlobStore(tmp_path)
+    datas = [b"rgb" * 1000, b"depth" * 500, b"rgb" * 1000, b"confidence"]
+    shas = store.put_many(datas)
+    assert shas == [sha256_hex(d) for d in datas]
+    assert [store.get(sha) for sha in shas] == datas
+    assert not list(tmp_path.rglob(".tmp-*"))  # every write renamed into place
+    assert store.put_many([]) == []
+
+
 def test_png_text_and_exif_chunks_are_removed():
     rgb = np.random.default_rng(0).integers(0, 255, (20, 30, 3)).astype(np.uint8)
     info = PngImagePlugin.PngInfo()
