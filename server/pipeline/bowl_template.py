@@ -341,35 +341,6 @@ class BowlTemplate:
             hi = np.where(above, hi, mid)
         out[sel[ok]] = 0.5 * (lo + hi)
         return out
-        a, b = t0[sel], t1[sel]
-        oo, dd = o[sel], d[sel]
-        ts = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, n_steps + 1)[None, :]
-        p = oo[:, None, :] + ts[..., None] * dd[:, None, :]
-        rr = np.hypot(p[..., 0], p[..., 1])
-        inside = rr <= R + 1e-9
-        wall = self.wall_height_mm(np.minimum(rr, R))
-        gv = np.where(inside, p[..., 2] - wall, -1.0)
-        # the first sample is on the rim plane: it must be inside the rim, in the air
-        pos = gv > 0
-        first_neg = np.argmax(~pos, axis=1)
-        ok = pos[:, 0] & (~pos).any(axis=1)
-        k = np.maximum(first_neg, 1)
-        rows = np.arange(len(sel))
-        hit_wall = inside[rows, k]  # crossing into the wall, not out through the rim circle
-        ok &= hit_wall
-        lo, hi = ts[rows, k - 1], ts[rows, k]
-        o_ok, d_ok = oo[ok], dd[ok]
-        lo, hi = lo[ok], hi[ok]
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            pm = o_ok + mid[:, None] * d_ok
-            rm = np.hypot(pm[:, 0], pm[:, 1])
-            gm = np.where(rm <= R, pm[:, 2] - self.wall_height_mm(np.minimum(rm, R)), -1.0)
-            above = gm > 0
-            lo = np.where(above, mid, lo)
-            hi = np.where(above, hi, mid)
-        out[sel[ok]] = 0.5 * (lo + hi)
-        return out
 
 
 def _above_cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
