@@ -201,27 +201,23 @@ def _depth_step(hts, wts, cen, r, Hm, rgb, depth, res_m, n_angles: int = 180) ->
     X = cen[0] + np.cos(th)[:, None] * rs[None, :]
     Y = cen[1] + np.sin(th)[:, None] * rs[None, :]
     h = _sample_depth(hts, wts, X.ravel(), Y.ravel(), Hm, rgb, depth).reshape(X.shape)
-    pts = []
-    n = len(rs)
-    for j in range(n_angles):
-        p = h[j]
-        if not np.all(np.isfinite(p)):
-            continue
-        top_k = int(np.argmax(p[: n // 2 + 4]))
-        table = float(np.median(p[-n // 4 :]))
-        half = 0.5 * (p[top_k] + table)
-        if p[top_k] - table < _MIN_LIP_DROP_M:
-            continue
-        below = np.nonzero(p[top_k:] < half)[0]
-        if not len(below):
-            continue
-        k = top_k + int(below[0])
-        t = (p[k - 1] - half) / max(p[k - 1] - p[k], 1e-12)  # linear between samples k-1, k
-        rr = rs[k - 1] + t * (rs[k] - rs[k - 1])
-        pts.append((cen[0] + np.cos(th[j]) * rr, cen[1] + np.sin(th[j]) * rr))
+    seen = np.all(np.isfinite(h), axis=1)
+    p, th = h[seen], th[seen]
+    n, rows = len(rs), np.arange(len(p))
+    top_k = np.argmax(p[:, : n // 2 + 4], axis=1)
+    top = p[rows, top_k]
+    table = np.median(p[:, -n // 4 :], axis=1)
+    half = 0.5 * (top + table)
+    below = (p < half[:, None]) & (np.arange(n)[None, :] >= top_k[:, None])
+    use = (top - table >= _MIN_LIP_DROP_M) & below.any(axis=1)
+    k = np.maximum(np.argmax(below, axis=1), 1)  # the first sample below half, after the top
+    before, after = p[rows, k - 1], p[rows, k]
+    t = (before - half) / np.maximum(before - after, 1e-12)  # linear between samples k-1, k
+    rr = rs[k - 1] + t * (rs[k] - rs[k - 1])
+    pts = np.column_stack([cen[0] + np.cos(th) * rr, cen[1] + np.sin(th) * rr])[use]
     if len(pts) < 20:
         return None
-    fit = fit_circle(np.asarray(pts))
+    fit = fit_circle(pts)
     return None if fit is None else (fit[0], fit[1])
 
 

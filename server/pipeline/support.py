@@ -113,7 +113,9 @@ def _refine(p: np.ndarray, n: np.ndarray, d: float, threshold_m: float) -> tuple
         r = p @ n + d
         sigma = MAD_TO_SIGMA * np.median(np.abs(r[inl]))
         thr = float(np.clip(3.0 * sigma, 0.3 * threshold_m, threshold_m))
-        inl = np.abs(r) < thr
+        previous, inl = inl, np.abs(r) < thr
+        if np.array_equal(inl, previous):  # a fixed point: another round would fit the same plane
+            break
     return n, float(d), inl
 
 
