@@ -7,6 +7,10 @@ capture's own request does not wait for a picture that may be looked at later or
 first request (the web page's thumbnails included) stores it as the version's `overlay`
 artefact; two first requests at once store the same bytes once. Keeping it is best effort: a
 request that drew the picture answers with it even if the database will not take it now.
+
+`overlay_thumbnail` is the picture at thumbnail size for lists: from the kept overlay when there
+is one, else drawn small (the photo decoded at a reduced scale, outlines without captions) and
+not kept, so a first look at a long list does not draw and store every full-size overlay.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from core.errors import DecodeError
 from server.blobs import BlobStore
 from server.db.models import Capture, Result, ResultArtefact
 from server.pipeline.decode import decode_rgb
@@ -107,3 +112,46 @@ def _keep(session: Session, blobs: BlobStore, result: Result, data: bytes) -> No
     except (SQLAlchemyError, OSError) as exc:
         session.rollback()
         log.info("overlay of result %s not kept (%s): it is drawn again next time", result.id, type(exc).__name__)
+
+
+def overlay_thumbnail(
+    blobs: BlobStore,
+    artefact: Callable[[Result | None, str], bytes | None],
+    capture: Capture,
+    result: Result | None,
+    width: int,
+) -> np.ndarray:
+    """(h, width, 3) uint8 RGB: the overlay of `result` at `width` pixels wide (the photo alone
+    when there is no measured result)."""
+    stored = artefact(result, "overlay")
+    if stored is not None:
+        return _fit(cv2.cvtColor(_decoded(stored, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB), width)
+    blob = next(b for b in capture.blobs if b.kind == "rgb")
+    full_w = int(capture.metadata_json["rgb"]["width"])
+    # JPEG decodes at 1/2, 1/4 or 1/8 scale for little more than the cost of reading it.
+    reduce = next((flag for factor, flag in _REDUCED if full_w // factor >= 2 * width), cv2.IMREAD_COLOR)
+    photo = _decoded(blobs.get(blob.sha256), reduce | cv2.IMREAD_IGNORE_ORIENTATION)
+    rgb = cv2.cvtColor(photo, cv2.COLOR_BGR2RGB)
+    labels_png = artefact(result, "item_labels")
+    if labels_png is None:
+        return _fit(rgb, width)
+    labels = _decoded(labels_png, cv2.IMREAD_UNCHANGED)
+    h, w = rgb.shape[:2]
+    labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
+    return _fit(draw_overlay(rgb, labels, list(result.body.get("items", [])), captions=False), width)
+
+
+_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+
+
+def _decoded(data: bytes, flags: int) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if image is None:
+        raise DecodeError("a stored picture could not be decoded")
+    return image
+
+
+def _fit(rgb: np.ndarray, width: int) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    height = max(1, round(h * width / w))
+    return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
+import numpy as np
 from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from core.errors import Forbidden, NotFound
 from core.metadata import CaptureMetadata
@@ -25,10 +27,12 @@ from server.api.deps import (
 from server.api.responses import PNG_RESPONSE, errors
 from server.api.upload import OPENAPI_BODY, UploadDep
 from server.auth import Principal, can_read_capture
+from server.blobs import BlobStore
 from server.db.models import Capture, Result
 from server.ingest import submit_capture
-from server.overlays import overlay_png
+from server.overlays import overlay_png, overlay_thumbnail
 from server.pipeline.decode import decode_depth, encode_depth_png16_mm
+from server.processing import Processor
 from server.schemas import CaptureOut, ResultVersionOut
 from server.views import capture_out, version_out
 
@@ -185,6 +189,14 @@ def get_overlay_png(
         slot=processor.slot,
     )
     return _png(png)
+
+
+def overlay_thumbnail_rgb(
+    id: str, session: Session, principal: Principal, blobs: BlobStore, processor: Processor, width: int
+) -> np.ndarray:
+    """The current result's overlay at `width` pixels wide, RGB (for the web page's lists)."""
+    capture = _readable_capture(session, principal, id)
+    return overlay_thumbnail(blobs, processor.artefact, capture, _result(session, capture, None), width)
 
 
 @router.get("/{id}/masks.png", response_class=Response, responses={**PNG_RESPONSE, **errors(401, 403, 404, 422)})

@@ -44,9 +44,11 @@ def draw_overlay(
     items: list[dict],
     alpha: float = 0.45,
     levels: tuple[tuple[float, np.ndarray], ...] = (),
+    captions: bool = True,
 ) -> np.ndarray:
     """Blend each item's mask onto the image, outline it and write its caption; for a bowl,
     draw its volume levels (the bowl paper's Fig. 4c: what a participant's app would show).
+    captions=False draws the masks and outlines only (a thumbnail, too small to read text).
 
     rgb : (H, W, 3) uint8, RGB
     item_labels : (H, W) integer at rgb resolution, 0 = background, k = the item whose
@@ -85,6 +87,8 @@ def draw_overlay(
             continue
         contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(canvas, contours, -1, tuple(int(c) for c in colour), thickness)
+        if not captions:
+            continue
         x, y = int(cols[0]), max(int(rows[0]) - 6, 12)
         text = item_caption(item)
         (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)

@@ -1,6 +1,6 @@
 """Pictures for the page: list thumbnails and the depth map as colours.
 
-thumbnail(png, width) -> bytes          a JPEG of the image scaled to `width` px
+jpeg(rgb) -> bytes                      a list thumbnail (server.overlays draws it) as JPEG
 depth_picture(png16_mm) -> bytes        16-bit depth (mm, 0 = none) as a colour PNG with
                                         a scale bar in millimetres
 """
@@ -26,12 +26,9 @@ def _decode(png: bytes, flags: int) -> np.ndarray:
     return image
 
 
-def thumbnail(png: bytes, width: int = THUMB_WIDTH) -> bytes:
-    image = _decode(png, cv2.IMREAD_COLOR)
-    h, w = image.shape[:2]
-    height = max(1, round(h * width / w))
-    small = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-    return cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+def jpeg(rgb: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB -> JPEG bytes (a list thumbnail)."""
+    return cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
 
 
 def depth_picture(png16_mm: bytes) -> bytes:

@@ -42,7 +42,7 @@ from server.settings import Settings
 from server.ui import format as fmt
 from server.ui.attention import flags
 from server.ui.deps import UI_ROLES, SignerDep, User, UserDep, check_csrf
-from server.ui.images import depth_picture, thumbnail
+from server.ui.images import THUMB_WIDTH, depth_picture, jpeg
 from server.ui.listing import ATTENTION, STATUSES, CaptureFilters, list_captures, participants
 from server.ui.plots import intake_svg
 from server.ui.session import COOKIE, SIGNIN_COOKIE
@@ -286,8 +286,8 @@ def overlay_png(
 def thumb_jpg(
     request: Request, capture_pk: str, user: UserDep, session: SessionDep, blobs: BlobsDep, processor: ProcessorDep
 ):
-    png = captures_api.get_overlay_png(capture_pk, session, user.principal, blobs, processor).body
-    return Response(thumbnail(png), media_type="image/jpeg", headers={"Cache-Control": "private, no-cache"})
+    rgb = captures_api.overlay_thumbnail_rgb(capture_pk, session, user.principal, blobs, processor, THUMB_WIDTH)
+    return Response(jpeg(rgb), media_type="image/jpeg", headers={"Cache-Control": "private, no-cache"})
 
 
 @router.get("/captures/{capture_pk}/depth.png")

@@ -299,6 +299,30 @@ def test_overlay_of_a_failed_run_is_the_photo_and_an_older_version_keeps_its_own
     assert_error(api.client.get(f"/v1/captures/{cid}/overlay.png?result_version=3", headers=device), 404)
 
 
+def test_a_thumbnail_is_drawn_small_without_keeping_an_overlay(api, ids, device):
+    from server.overlays import overlay_thumbnail
+
+    cap = capture_for(ids, seed=22)
+    cid = post(api, cap, device).json()["id"]
+    state = api.app.state
+
+    def thumb() -> np.ndarray:
+        with state.session_factory() as s:
+            capture = s.get(Capture, cid)
+            return overlay_thumbnail(state.blobs, state.processor.artefact, capture, capture.current_result, 160)
+
+    small = thumb().astype(int)
+    assert _overlay_artefacts(api, cid) == []  # a list's first view draws no full-size overlay
+    photo = cv2.resize(cap.rgb, small.shape[1::-1], interpolation=cv2.INTER_AREA).astype(int)
+    inside = cv2.resize(cap.masks.astype(np.uint8), small.shape[1::-1], interpolation=cv2.INTER_NEAREST) > 0
+    assert small.shape[1] == 160 and np.abs(small[inside] - photo[inside]).mean() > 10  # the item is tinted
+    api.client.get(f"/v1/captures/{cid}/overlay.png", headers=device)
+    assert _overlay_artefacts(api, cid) == ["overlay"]
+    from_kept = thumb().astype(int)
+    # The same picture either way, but for the captions the small one leaves out.
+    assert from_kept.shape == small.shape and np.median(np.abs(from_kept - small)) <= 3
+
+
 def test_an_overlay_another_request_kept_first_is_not_an_error(api, ids, device):
     from server.overlays import _keep
 
