@@ -45,6 +45,7 @@ from server.overlays import levels_json
 from server.pipeline.bowl_template import BowlTemplate
 from server.pipeline.decode import Limits, decode_capture, encode_depth_png16_mm
 from server.pipeline.inputs import CaptureInputs, Reference
+from server.pipeline.parallel import pool
 from server.pipeline.result import PIPELINE_VERSION, PipelineOutput
 from server.stereo_calibrations import resolve_calibration
 
@@ -106,15 +107,17 @@ def _png(image: np.ndarray) -> bytes:
 
 
 def encode_artefacts(output: PipelineOutput) -> dict[str, bytes]:
-    """The result's artefacts as stored: kind -> bytes (PNG; the bowl levels JSON)."""
+    """The result's artefacts as stored: kind -> bytes (PNG; the bowl levels JSON). The PNGs
+    are compressed side by side (OpenCV releases the GIL)."""
     a = output.artefacts
-    out = {}
+    encoders = {}
     if a.depth_used_m is not None:
-        out["depth_used"] = encode_depth_png16_mm(a.depth_used_m)
+        encoders["depth_used"] = lambda: encode_depth_png16_mm(a.depth_used_m)
     if a.item_labels is not None:
-        out["item_labels"] = _png(a.item_labels)
+        encoders["item_labels"] = lambda: _png(a.item_labels)
     if a.reference_labels is not None:
-        out["reference_labels"] = _png(a.reference_labels)
+        encoders["reference_labels"] = lambda: _png(a.reference_labels)
+    out = dict(zip(encoders, pool().map(lambda encode: encode(), encoders.values())))
     if a.overlay_levels:
         out["overlay_levels"] = levels_json(a.overlay_levels)
     return out
