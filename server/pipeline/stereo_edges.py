@@ -6,12 +6,20 @@ surface's disparity, and beside a large near surface the reverse (foreground fat
 window shifted or cut so that it lies wholly on the pixel's own side of the step is the
 classic remedy; the items' segmentation says which side each pixel is on, so near an outline
 each pixel's disparity is matched again with a Gauss-Newton window (stereo_subpixel) cut to
-the pixels of its own region, started from its own side's disparity:
+the pixels of its own region, started from its own side's disparity. Cutting the window is not
+enough where the images are normalised by their local mean and contrast over the whole image:
+beside a bright plate a dark food's pixels all become "much darker than around", and so does
+the dark wall the other camera sees below the food's edge, which then matches the food's rim
+at the plate's disparity. Each side is therefore compared by its own statistics alone:
 
 - the band is ``band_px`` either side of each outline;
 - a pixel in the band searches the whole disparities between the least and the largest
   matched around it (both sides of the step), 2 beyond each, with a window cut to its own
-  side (_search), and is refined from the best with the window cut likewise;
+  side (_search), the left image normalised by the mean and contrast of the region's own
+  pixels and, at each disparity, the right image by those of the pixels the region falls on
+  at that disparity;
+- it is refined from the best with the window cut likewise, the right image normalised by the
+  pixels the region's pixels fall on at their starting disparities (_own_side_right);
 - it keeps the new disparity when the refinement converges; outside the items only pixels
   that were matched are matched again (a hole there beside a raised item is an occlusion,
   whose match the right view does not hold), and one that does not converge is left
@@ -30,7 +38,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from server.pipeline.stereo_subpixel import normalise, refine_disparity
+from server.pipeline.stereo_subpixel import normalise, refine_normalised
 
 BAND_PX = 6  # a step's wrong band is as wide as the occlusion beside it: a few pixels
 SEARCH_REACH_PX = 4  # the disparities searched are those found this far beyond the band
@@ -95,9 +103,10 @@ def refine_at_outlines(
         start = np.where(c_rim, start, np.where(valid[crop], np.nan_to_num(cur), 0.0))
         support = c_side & (c_rim | valid[crop])
         # the right image's columns a window of this side reaches (the whole width: disparities shift it)
-        d_new, _, ok = refine_disparity(
-            left[y0:y1], right[y0:y1], _pad_cols(start, x0, W), _pad_cols(support, x0, W), iterations=ITERATIONS
-        )
+        start_rows, support_rows = _pad_cols(start, x0, W), _pad_cols(support, x0, W)
+        Ln = normalise(left[y0:y1], _pad_cols(c_side, x0, W))
+        Rn = normalise(right[y0:y1], _own_side_right(start_rows, support_rows))
+        d_new, _, ok = refine_normalised(Ln, Rn, start_rows, support_rows, iterations=ITERATIONS)
         d_new, ok = d_new[:, x0:x1], ok[:, x0:x1]
         take = c_rim & ok
         if k == 0:
@@ -127,12 +136,14 @@ def _search(
     image's same rows, whole; side, rim : (h, w) bool, the region's pixels and its band pixels;
     d_lo, d_hi : (h, w) the least and largest matched disparities around each pixel. Each rim
     pixel searches every whole disparity from 2 below d_lo to 2 above d_hi, its cost the mean
-    squared difference of the locally normalised images over the window's pixels of its own
-    side (WINDOW_PX square), and the parabola through the best cost and its two neighbours
-    gives the start of the sub-pixel refinement. The disparities are visited in turn, keeping
-    only the best cost so far and its neighbours: memory does not grow with the span."""
-    L = normalise(left)
-    R = normalise(right_rows)
+    squared difference over the window's pixels of its own side (WINDOW_PX square) of the
+    images normalised by their own side's statistics (stereo_subpixel.normalise with a mask:
+    the left by the region's pixels, the right by the pixels the region falls on at that
+    disparity), and the parabola through the best cost and its two neighbours gives the start
+    of the sub-pixel refinement. The disparities are visited in turn, keeping only the best
+    cost so far and its neighbours: memory does not grow with the span."""
+    L = np.asarray(left, dtype=np.float32)
+    R = np.asarray(right_rows, dtype=np.float32)
     h, w = L.shape
     W = R.shape[1]
     if not rim.any():
@@ -142,7 +153,12 @@ def _search(
     d_min, d_max = int(lo[rim].min()), int(hi[rim].max())
     sidef = side.astype(np.float32)
     k = (WINDOW_PX, WINDOW_PX)
-    count = cv2.boxFilter(sidef, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    def wsum(a: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(a, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    count = wsum(sidef)
+    Ln = normalise(L, side)
     xs = np.arange(w)
     n = d_max - d_min + 1
     best = np.zeros((h, w), np.int64)  # index of the first least cost, as argmin gives it
@@ -155,10 +171,10 @@ def _search(
         ok = (cols >= 0) & (cols < W)
         shifted = np.zeros((h, w), np.float32)
         shifted[:, ok] = R[:, cols[ok]]
-        e = (L - shifted) ** 2 * sidef
-        c = cv2.boxFilter(e, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        # the right image's pixels this side's window falls on at d, normalised by their own statistics
+        Rn = normalise(shifted, side)
         with np.errstate(divide="ignore", invalid="ignore"):
-            c = c / count
+            c = wsum((Ln - Rn) ** 2 * sidef) / count
         inside = (d >= lo) & (d <= hi) & rim & np.isfinite(c)
         c = np.where(inside, c, np.float32(np.inf)).astype(np.float32)
         after = best == j - 1
@@ -175,6 +191,18 @@ def _search(
         den = c0 - 2 * c1 + c2
         frac = np.where(np.isfinite(den) & (den > 0) & interior, 0.5 * (c0 - c2) / den, 0.0)
     return d_min + best + np.clip(frac, -0.5, 0.5)
+
+
+def _own_side_right(disp: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the right image's pixels that the left image's `side` pixels fall on at
+    their disparities `disp` (H, W) px, each to the nearest column: where the right camera
+    sees that side's surface (a wall the left camera does not see stays out)."""
+    ys, xs = np.nonzero(side)
+    cols = np.rint(xs - disp[ys, xs]).astype(np.int64)
+    keep = (cols >= 0) & (cols < side.shape[1])
+    out = np.zeros(side.shape, bool)
+    out[ys[keep], cols[keep]] = True
+    return out
 
 
 def _pad_cols(a: np.ndarray, x0: int, width: int) -> np.ndarray:

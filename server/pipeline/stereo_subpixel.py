@@ -33,15 +33,28 @@ ITERATIONS = 3
 MAX_STEP_PX = 1.0
 
 
-def normalise(img: np.ndarray) -> np.ndarray:
+def normalise(img: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """(H, W) any -> (H, W) float32 with the local mean removed and divided by the local
-    contrast (both over a Gaussian of NORMALISE_SD_PX), plus a floor of 1 grey level."""
+    contrast (both over a Gaussian of NORMALISE_SD_PX), plus a floor of 1 grey level.
+
+    mask : (H, W) bool or None; given, the mean and contrast are those of the mask's pixels
+    alone (a surface normalised by its own statistics, not by a brighter one beside it); the
+    pixels near it are normalised by the same statistics, so interpolating across its border
+    sees the image as it is, and pixels far from it (Gaussian weight below 1e-3) are 0."""
     a = np.asarray(img, dtype=np.float32)
     k = (0, 0)
-    mu = cv2.GaussianBlur(a, k, NORMALISE_SD_PX)
-    d = a - mu
-    sd = np.sqrt(cv2.GaussianBlur(d * d, k, NORMALISE_SD_PX))
-    return d / np.maximum(sd, 1.0)
+    if mask is None:
+        mu = cv2.GaussianBlur(a, k, NORMALISE_SD_PX)
+        d = a - mu
+        sd = np.sqrt(cv2.GaussianBlur(d * d, k, NORMALISE_SD_PX))
+        return d / np.maximum(sd, 1.0)
+    m = np.asarray(mask, dtype=np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wsum = cv2.GaussianBlur(m, k, NORMALISE_SD_PX)
+        mu = cv2.GaussianBlur(a * m, k, NORMALISE_SD_PX) / wsum
+        var = cv2.GaussianBlur(a * a * m, k, NORMALISE_SD_PX) / wsum - mu * mu
+        out = (a - mu) / np.sqrt(np.maximum(var, 1.0))
+    return np.where(wsum > 1e-3, out, 0.0).astype(np.float32)
 
 
 def refine_disparity(
@@ -56,8 +69,16 @@ def refine_disparity(
     float64 px, converged (H, W) bool). Pixels outside valid are returned unchanged with
     standard error inf; pixels whose steps did not settle are not converged.
     """
-    Ln = normalise(left)
-    Rn = normalise(right)
+    return refine_normalised(normalise(left), normalise(right), disp, valid, iterations)
+
+
+def refine_normalised(
+    Ln: np.ndarray, Rn: np.ndarray, disp: np.ndarray, valid: np.ndarray, iterations: int = ITERATIONS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """refine_disparity on images already normalised (normalise), e.g. each by the statistics
+    of one surface's pixels: Ln, Rn (H, W) float32; the rest as refine_disparity."""
+    Ln = np.asarray(Ln, dtype=np.float32)
+    Rn = np.asarray(Rn, dtype=np.float32)
     Gx = cv2.Sobel(Rn, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)  # central difference
     H, W = Ln.shape
     xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))

@@ -29,8 +29,10 @@ def test_an_item_ringed_by_unmatched_pixels_is_left_as_matched():
 
 
 def _search_stacked(left, right_rows, x0, side, rim, d_lo, d_hi):
-    """The search with every disparity's costs held at once, as a reference."""
-    L, R = normalise(left), normalise(right_rows)
+    """The search with every disparity's costs held at once, as a reference: each side-cut
+    window's mean squared difference of the images normalised by the side's own statistics
+    (the right one's at each disparity, the side moved by it)."""
+    L = normalise(left, side)
     h, w = L.shape
     lo = np.where(rim, np.floor(d_lo) - 2, 0)
     hi = np.where(rim, np.ceil(d_hi) + 2, 0)
@@ -42,10 +44,11 @@ def _search_stacked(left, right_rows, x0, side, rim, d_lo, d_hi):
     costs = np.full((d_max - d_min + 1, h, w), np.inf, np.float32)
     for j, d in enumerate(range(d_min, d_max + 1)):
         cols = xs + x0 - d
-        ok = (cols >= 0) & (cols < R.shape[1])
+        ok = (cols >= 0) & (cols < right_rows.shape[1])
         shifted = np.zeros((h, w), np.float32)
-        shifted[:, ok] = R[:, cols[ok]]
-        c = cv2.boxFilter((L - shifted) ** 2 * sidef, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        shifted[:, ok] = right_rows[:, cols[ok]]
+        R = normalise(shifted, side)
+        c = cv2.boxFilter((L - R) ** 2 * sidef, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
         with np.errstate(divide="ignore", invalid="ignore"):
             c = c / count
         costs[j] = np.where((d >= lo) & (d <= hi) & rim & np.isfinite(c), c, np.inf)
@@ -96,3 +99,40 @@ def test_the_search_of_an_empty_rim_is_empty():
     none = np.zeros((20, 30), bool)
     got = _search(left, left, 0, none, none, np.full((20, 30), np.inf), np.full((20, 30), -np.inf))
     assert got.shape == (20, 30) and not got.any()
+
+
+def test_a_dark_item_beside_a_bright_plate_keeps_its_own_disparity_at_the_wall_side():
+    # A dark, faintly dotted item (disparity 20) on a bright, strongly dotted plate
+    # (disparity 12). The right camera sees the item's right wall, a flat dark band of 8 px
+    # between the item's top and the plate. Normalised by the whole image's local statistics,
+    # the item's rim and that band are both "much darker than around" and the rim matches the
+    # plate's disparity; compared by each side's own statistics it keeps its own.
+    H, W = 80, 200
+    d_item, d_plate = 20.0, 12.0
+    plate = _dots((H, W + 40), seed=3).astype(np.float64)
+    item = 60.0 + 0.12 * (_dots((H, W + 40), seed=4).astype(np.float64) - 10.0)
+    x_a, x_b = 70, 130  # the item's columns in the left image
+    regions = np.zeros((H, W), int)
+    regions[10:70, x_a:x_b] = 1
+    left = plate[:, :W].copy()
+    left[regions == 1] = item[:, :W][regions == 1]
+    # right image: the plate moved by its disparity, the item by its own, the wall between
+    right = np.asarray(_shifted(plate.astype(np.float32), d_plate), np.float64)[:, :W]
+    item_r = np.asarray(_shifted(item.astype(np.float32), d_item), np.float64)[:, :W]
+    rr = slice(10, 70)
+    right[rr, x_a - int(d_item) : x_b - int(d_item)] = item_r[rr, x_a - int(d_item) : x_b - int(d_item)]
+    right[rr, x_b - int(d_item) : x_b - int(d_plate)] = 30.0  # the wall, seen by the right camera only
+    rng = np.random.default_rng(0)
+    left = np.clip(left + rng.normal(0, 1.0, left.shape), 0, 255).astype(np.uint8)
+    right = np.clip(right + rng.normal(0, 1.0, right.shape), 0, 255).astype(np.uint8)
+    # the matcher's state: the plate disparity has spread over the item's last 6 columns
+    disp = np.where(regions == 1, d_item, d_plate)
+    disp[10:70, x_b - 6 : x_b] = d_plate
+    disp[:, : int(d_item) + 4] = 0.0
+    valid = disp > 0
+    out, ok = refine_at_outlines(left, right, disp, valid, regions)
+    rim = np.zeros((H, W), bool)
+    rim[14:66, x_b - 4 : x_b] = True
+    assert ok[rim].all()
+    assert np.median(np.abs(out[rim] - d_item)) < 0.2
+    assert np.mean(np.abs(out[rim] - d_item) > 1.0) < 0.05
