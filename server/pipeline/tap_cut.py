@@ -90,6 +90,33 @@ def grabcut(rgb: np.ndarray, seeds: np.ndarray, iterations: int, *, max_px: int 
     return fg, scale
 
 
+def like_colour(rgb: np.ndarray, sample: np.ndarray, *, noise: float = 2.0, chi2: float = 11.34) -> np.ndarray:
+    """(H, W) bool: the pixels whose CIELAB colour could be drawn from the sample's, by the
+    Mahalanobis distance to its mean under its covariance plus the image noise (`noise` sd in
+    8-bit Lab units per channel, which keeps a flat-coloured sample from matching only itself),
+    within the chi-square bound of 3 degrees of freedom at 99 % (`chi2`).
+    rgb : (H, W, 3) uint8 RGB; sample : (H, W) bool, at least 4 pixels (else nothing matches)."""
+    if np.count_nonzero(sample) < 4:
+        return np.zeros(sample.shape, bool)
+    lab = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2LAB).astype(np.float32)
+    pts = lab[sample]
+    mean = pts.mean(axis=0)
+    cov = np.cov(pts, rowvar=False) + noise**2 * np.eye(3)
+    d = lab - mean
+    d2 = np.einsum("...i,ij,...j->...", d, np.linalg.inv(cov).astype(np.float32), d)
+    return d2 <= chi2
+
+
+def _inside(mask: np.ndarray) -> np.ndarray:
+    """The connected parts of an (H, W) bool mask that do not reach its border."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    h, w = mask.shape
+    x0, y0, cw, ch = stats[:, 0], stats[:, 1], stats[:, 2], stats[:, 3]
+    ok = (x0 > 0) & (y0 > 0) & (x0 + cw < w) & (y0 + ch < h)
+    ok[0] = False
+    return ok[lab]
+
+
 def _component(mask: np.ndarray, x: int, y: int) -> np.ndarray | None:
     _, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     return None if lab[y, x] == 0 else lab == lab[y, x]
@@ -163,7 +190,22 @@ def cut_at_tap(
     # similar colour
     dist_in = cv2.distanceTransform(np.pad(g, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
     core = dist_in > core_share * r_eq
-    seeds[(core | disc(g.shape, (x - x0, y - y0), max(2.0, 0.2 * r_eq))) & g] = cv2.GC_FGD
+    # sure food: the part of the guess's core and of a disc at the tap that is connected to
+    # the tap and looks like the food right at it (a guess that spilled onto the plate has
+    # plate in its core)
+    img = rgb[y0:y1, x0:x1]
+    tx, ty = x - x0, y - y0
+    inner = (core | disc(g.shape, (tx, ty), max(2.0, 0.2 * r_eq))) & g
+    sure = _component(inner & like_colour(img, disc(g.shape, (tx, ty), 2.0) & g), tx, ty)
+    if sure is None:
+        sure = disc(g.shape, (tx, ty), 1.0) & g
+    seeds[sure] = cv2.GC_FGD
+    # pixels beyond the guess that look like the sure food start as probably food: GrabCut
+    # keeps what it starts as background when its colour is in the background's model, so the
+    # rest of a partial instance and a portion's other pieces would be lost to it. A region of
+    # that colour running out of the crop is the plate or the table, not the food.
+    alike = like_colour(img, sure) & (seeds == cv2.GC_PR_BGD) & ~soft
+    seeds[_inside(alike)] = cv2.GC_PR_FGD
     fg, scale = grabcut(rgb[y0:y1, x0:x1], seeds, iterations, max_px=max_px)
     fg = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
     at_tap = _component(fg, x - x0, y - y0)
