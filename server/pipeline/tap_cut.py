@@ -90,21 +90,41 @@ def grabcut(rgb: np.ndarray, seeds: np.ndarray, iterations: int, *, max_px: int 
     return fg, scale
 
 
-def like_colour(rgb: np.ndarray, sample: np.ndarray, *, noise: float = 2.0, chi2: float = 11.34) -> np.ndarray:
-    """(H, W) bool: the pixels whose CIELAB colour could be drawn from the sample's, by the
+def like_colour(
+    lab: np.ndarray,
+    sample: np.ndarray,
+    where: np.ndarray,
+    *,
+    noise: float = 2.0,
+    chi2: float = 11.34,
+    max_px: int | None = None,
+) -> np.ndarray:
+    """(H, W) bool: the pixels of `where` whose colour could be drawn from the sample's, by the
     Mahalanobis distance to its mean under its covariance plus the image noise (`noise` sd in
-    8-bit Lab units per channel, which keeps a flat-coloured sample from matching only itself),
-    within the chi-square bound of 3 degrees of freedom at 99 % (`chi2`).
-    rgb : (H, W, 3) uint8 RGB; sample : (H, W) bool, at least 4 pixels (else nothing matches)."""
-    if np.count_nonzero(sample) < 4:
-        return np.zeros(sample.shape, bool)
-    lab = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2LAB).astype(np.float32)
-    pts = lab[sample]
-    mean = pts.mean(axis=0)
+    8-bit CIELAB units per channel, which keeps a flat-coloured sample from matching only
+    itself), within the chi-square bound of 3 degrees of freedom at 99 % (`chi2`).
+    lab : (H, W, 3) uint8 OpenCV CIELAB; sample, where : (H, W) bool. Nothing matches when the
+    sample has fewer than 4 pixels. max_px : decide on the image scaled down to at most this
+    many pixels (area means), as GrabCut will see it, and scale the answer back up."""
+    out = np.zeros(sample.shape, bool)
+    if np.count_nonzero(sample) < 4 or not where.any():
+        return out
+    pts = lab[sample].astype(np.float64)
     cov = np.cov(pts, rowvar=False) + noise**2 * np.eye(3)
-    d = lab - mean
-    d2 = np.einsum("...i,ij,...j->...", d, np.linalg.inv(cov).astype(np.float32), d)
-    return d2 <= chi2
+    whiten = np.linalg.cholesky(np.linalg.inv(cov))  # d2 = |(c - mean) @ whiten|^2
+    h, w = sample.shape
+    scale = 1.0 if max_px is None else min(1.0, float(np.sqrt(max_px / max(h * w, 1))))
+    work, at = lab, where
+    if scale < 1.0:
+        size = (max(2, int(round(w * scale))), max(2, int(round(h * scale))))
+        work = cv2.resize(lab, size, interpolation=cv2.INTER_AREA)
+        at = cv2.resize(where.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
+    y = (work[at].astype(np.float64) - pts.mean(axis=0)) @ whiten
+    small = np.zeros(at.shape, bool)
+    small[at] = (y * y).sum(axis=1) <= chi2
+    if scale < 1.0:
+        small = cv2.resize(small.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    return small & where
 
 
 def _inside(mask: np.ndarray) -> np.ndarray:
@@ -193,10 +213,10 @@ def cut_at_tap(
     # sure food: the part of the guess's core and of a disc at the tap that is connected to
     # the tap and looks like the food right at it (a guess that spilled onto the plate has
     # plate in its core)
-    img = rgb[y0:y1, x0:x1]
+    lab = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2LAB)
     tx, ty = x - x0, y - y0
     inner = (core | disc(g.shape, (tx, ty), max(2.0, 0.2 * r_eq))) & g
-    sure = _component(inner & like_colour(img, disc(g.shape, (tx, ty), 2.0) & g), tx, ty)
+    sure = _component(like_colour(lab, disc(g.shape, (tx, ty), 2.0) & g, inner), tx, ty)
     if sure is None:
         sure = disc(g.shape, (tx, ty), 1.0) & g
     seeds[sure] = cv2.GC_FGD
@@ -204,7 +224,7 @@ def cut_at_tap(
     # keeps what it starts as background when its colour is in the background's model, so the
     # rest of a partial instance and a portion's other pieces would be lost to it. A region of
     # that colour running out of the crop is the plate or the table, not the food.
-    alike = like_colour(img, sure) & (seeds == cv2.GC_PR_BGD) & ~soft
+    alike = like_colour(lab, sure, (seeds == cv2.GC_PR_BGD) & ~soft, max_px=max_px)
     seeds[_inside(alike)] = cv2.GC_PR_FGD
     fg, scale = grabcut(rgb[y0:y1, x0:x1], seeds, iterations, max_px=max_px)
     fg = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)

@@ -8,7 +8,7 @@ import numpy as np
 from server.pipeline.detections import Detection
 from server.pipeline.masks import mask_box
 from server.pipeline.prompts import NamedItem, assign_named_items
-from server.pipeline.tap_cut import cut_at_tap, half_covered, pixel_at, rim_band, share_contested
+from server.pipeline.tap_cut import cut_at_tap, half_covered, like_colour, pixel_at, rim_band, share_contested
 
 
 def disc(h, w, cx, cy, r):
@@ -169,3 +169,68 @@ def test_a_tap_is_in_the_pixel_whose_centre_is_nearest():
     assert pixel_at((10.6, 5.2), (20, 30)) == (11, 5)
     assert pixel_at((10.4, 5.5), (20, 30)) == (10, 6)
     assert pixel_at((-0.3, 19.7), (20, 30)) == (0, 19)  # the image's outer half pixels: its edge pixels
+
+
+def shaded(h, w, cx, cy, r, colour):
+    """A sphere's or dome's footprint lit from above-left: its colour scaled by the cosine of
+    the light on its surface (Lambert, plus ambient), so its edge is darker than its top.
+    Returns the (H, W) bool footprint and (H, W, 3) float colours."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    u, v = (xx - cx) / r, (yy - cy) / r
+    inside = u * u + v * v <= 1.0
+    nz = np.sqrt(np.clip(1.0 - u * u - v * v, 0.0, 1.0))
+    light = np.array([-0.3, -0.3, 0.9]) / np.linalg.norm([-0.3, -0.3, 0.9])
+    lam = np.clip(u * light[0] + v * light[1] + nz * light[2], 0.0, 1.0)
+    return inside, (0.35 + 0.65 * lam)[..., None] * np.asarray(colour, float)
+
+
+def render_shaded(h, w, foods, rng):
+    """render()'s scene with shaded foods: foods is a list of (cx, cy, r, colour)."""
+    img = np.full((h, w, 3), 110.0)
+    img[disc(h, w, w // 2, h // 2, min(h, w) // 2 - 10)] = (225, 222, 215)
+    masks = []
+    for cx, cy, r, colour in foods:
+        m, c = shaded(h, w, cx, cy, r, colour)
+        img[m] = c[m]
+        masks.append(m)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7) + rng.normal(0, 2.0, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8), masks
+
+
+def test_a_shaded_food_seen_in_part_grows_to_its_darker_edge():
+    # the instance covers the lit middle of a dome; the rest, most of the food, is its own
+    # colour in shade, which must not become the background's colour
+    rng = np.random.default_rng(7)
+    h, w = 240, 320
+    img, (dome,) = render_shaded(h, w, [(160, 120, 36, (70, 100, 200))], rng)
+    partial = dome & disc(h, w, 156, 116, 22)
+    m = cut_at_tap(img, (156, 116), partial)
+    # the shaded rim blurs into the plate over a pixel or two of ~230 edge pixels: IoU >= 0.9
+    assert m is not None and iou(m, dome) >= 0.9
+
+
+def test_the_shaded_pieces_of_a_portion_join_the_tapped_one():
+    rng = np.random.default_rng(8)
+    h, w = 240, 320
+    centres = ((150, 120), (172, 126), (156, 142))
+    img, balls = render_shaded(h, w, [(x, y, 8, (90, 200, 190)) for x, y in centres], rng)
+    m = cut_at_tap(img, (150, 120), balls[0])
+    assert m is not None and iou(m, np.logical_or.reduce(balls)) >= 0.85
+
+
+def test_a_shaded_food_is_like_its_own_colour_and_unlike_the_plate():
+    # a sample from the lit top of a dome: the plate is not like it; of its shaded flanks, the
+    # same colour in less light, those as lit as the sample's darker pixels are (a part of
+    # them: enough to seed GrabCut, which decides the rest)
+    rng = np.random.default_rng(10)
+    h, w = 240, 320
+    img, (dome,) = render_shaded(h, w, [(160, 120, 30, (200, 60, 40))], rng)
+    lab = cv2.cvtColor(img, cv2.COLOR_RGB2LAB)
+    top = dome & disc(h, w, 154, 114, 12)
+    plate = disc(h, w, w // 2, h // 2, min(h, w) // 2 - 10) & ~disc(h, w, 160, 120, 33)
+    alike = like_colour(lab, top, np.ones((h, w), bool))
+    assert alike[top].mean() >= 0.95  # the sample's own pixels: the 99 % bound, less noise
+    assert not alike[plate].any()
+    near = dome & ~disc(h, w, 160, 120, 20) & disc(h, w, 160, 120, 27)  # the flanks, off the blurred rim
+    assert alike[near].mean() >= 0.1
+    assert not like_colour(lab, top & disc(h, w, 154, 114, 0), np.ones((h, w), bool)).any()  # 1 pixel
