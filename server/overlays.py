@@ -4,13 +4,14 @@ A run stores what the picture is made of (the item label image, a bowl's volume 
 the upload's pixels) and the result's items; the picture itself is drawn from those and the
 capture's stored rgb by server.pipeline.overlay.draw_overlay at the working resolution, so the
 capture's own request does not wait for a picture that may be looked at later or never. The
-first request (the web page's thumbnails included) stores it as the version's `overlay`
-artefact; two first requests at once store the same bytes once. Keeping it is best effort: a
-request that drew the picture answers with it even if the database will not take it now.
+first request for it stores it as the version's `overlay` artefact; two first requests at once
+store the same bytes once. Keeping it is best effort: a request that drew the picture answers
+with it even if the database will not take it now.
 
 `overlay_thumbnail` is the picture at thumbnail size for lists: from the kept overlay when there
-is one, else drawn small (the photo decoded at a reduced scale, outlines without captions) and
-not kept, so a first look at a long list does not draw and store every full-size overlay.
+is one, else drawn small (the photo decoded at a reduced scale, the masks and outlines without
+captions or a bowl's levels) and not kept, so a first look at a long list does not draw and
+store every full-size overlay.
 """
 
 from __future__ import annotations
@@ -128,7 +129,8 @@ def overlay_thumbnail(
         return _fit(cv2.cvtColor(_decoded(stored, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB), width)
     blob = next(b for b in capture.blobs if b.kind == "rgb")
     full_w = int(capture.metadata_json["rgb"]["width"])
-    # JPEG decodes at 1/2, 1/4 or 1/8 scale for little more than the cost of reading it.
+    # JPEG decodes at 1/2, 1/4 or 1/8 scale for little more than the cost of reading it; OpenCV
+    # decodes a PNG whole and then scales it down.
     reduce = next((flag for factor, flag in _REDUCED if full_w // factor >= 2 * width), cv2.IMREAD_COLOR)
     photo = _decoded(blobs.get(blob.sha256), reduce | cv2.IMREAD_IGNORE_ORIENTATION)
     rgb = cv2.cvtColor(photo, cv2.COLOR_BGR2RGB)
