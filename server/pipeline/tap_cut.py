@@ -6,8 +6,12 @@ first cut from the tap alone, is only a guess of the food's extent (an instance 
 half a food the model has not seen, or runs into a neighbour of the same colour).
 `cut_at_tap` re-cuts that guess with OpenCV's GrabCut on a crop around it:
 
-- sure food: a small disc at the tap (the tap is on the food: the mask must hold it);
-- probably food: the guess;
+- sure food: the part of the guess's core and of a small disc at the tap that is connected to
+  the tap and has the colour of the food at the tap (`like_colour`; the tap is on the food:
+  the mask must hold it);
+- probably food: the guess, and the parts of the crop beyond it that have the sure food's
+  colour and do not run out of the searched crop (the rest of a partial instance, a
+  portion's other pieces);
 - probably not food: the rest of the crop near the guess (a partial instance grows into it
   where its colour is the food's), and the masks other tapped items hold for now;
 - sure background: the crop beyond reach, the other foods (small discs at the other items'
@@ -166,7 +170,7 @@ def cut_at_tap(
     rim : (H, W) bool the plates' rim bands (rim_band)
     reach : the guess grows by at most this share of its equivalent radius in one piece
     core_share : guess pixels deeper inside it than this share of its equivalent radius are
-        sure food
+        sure food where their colour is the food's at the tap
     pieces_reach : the crop, where the rest of the food and its other pieces are looked for,
         extends this many equivalent radii beyond the guess
     max_px : GrabCut runs on the crop scaled down to at most this many pixels (its cost grows
@@ -205,14 +209,12 @@ def cut_at_tap(
     seeds[g] = cv2.GC_PR_FGD
     seeds[soft] = cv2.GC_PR_BGD
     seeds[other | ring] = cv2.GC_BGD
-    # sure food: the tap, and the guess's core (an instance's interior is food; its edges are
-    # what is in doubt), so GrabCut cannot give the whole guess away to a background of
-    # similar colour
+    # the guess's core: an instance's interior is food, its edges are what is in doubt
     dist_in = cv2.distanceTransform(np.pad(g, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
     core = dist_in > core_share * r_eq
-    # sure food: the part of the guess's core and of a disc at the tap that is connected to
-    # the tap and looks like the food right at it (a guess that spilled onto the plate has
-    # plate in its core)
+    # sure food, so GrabCut cannot give the whole guess away to a background of similar
+    # colour: the part of the core and of a disc at the tap that is connected to the tap and
+    # looks like the food right at it (a guess that spilled onto the plate has plate in its core)
     lab = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2LAB)
     tx, ty = x - x0, y - y0
     inner = (core | disc(g.shape, (tx, ty), max(2.0, 0.2 * r_eq))) & g
