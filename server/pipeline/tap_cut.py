@@ -131,13 +131,15 @@ def like_colour(
     return small & where
 
 
-def _inside(mask: np.ndarray) -> np.ndarray:
-    """The connected parts of an (H, W) bool mask that do not reach its border."""
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    h, w = mask.shape
-    x0, y0, cw, ch = stats[:, 0], stats[:, 1], stats[:, 2], stats[:, 3]
-    ok = (x0 > 0) & (y0 > 0) & (x0 + cw < w) & (y0 + ch < h)
+def _inside(mask: np.ndarray, within: np.ndarray) -> np.ndarray:
+    """The connected parts of an (H, W) bool mask that touch neither its border nor a
+    pixel outside `within` (H, W) bool, the region searched: a part cut off there runs on."""
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    beyond = np.pad(~np.asarray(within, bool), 1, constant_values=True).astype(np.uint8)
+    edge = cv2.dilate(beyond, np.ones((3, 3), np.uint8))[1:-1, 1:-1].astype(bool)
+    ok = np.ones(n, bool)
     ok[0] = False
+    ok[lab[edge & mask]] = False
     return ok[lab]
 
 
@@ -225,9 +227,10 @@ def cut_at_tap(
     # pixels beyond the guess that look like the sure food start as probably food: GrabCut
     # keeps what it starts as background when its colour is in the background's model, so the
     # rest of a partial instance and a portion's other pieces would be lost to it. A region of
-    # that colour running out of the crop is the plate or the table, not the food.
+    # that colour running out of the searched crop (beyond `far`, or the image's edge) is the
+    # plate or the table, not the food.
     alike = like_colour(lab, sure, (seeds == cv2.GC_PR_BGD) & ~soft, max_px=max_px)
-    seeds[_inside(alike)] = cv2.GC_PR_FGD
+    seeds[_inside(alike, dist <= far)] = cv2.GC_PR_FGD
     fg, scale = grabcut(rgb[y0:y1, x0:x1], seeds, iterations, max_px=max_px)
     fg = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
     at_tap = _component(fg, x - x0, y - y0)

@@ -234,3 +234,32 @@ def test_a_shaded_food_is_like_its_own_colour_and_unlike_the_plate():
     near = dome & ~disc(h, w, 160, 120, 20) & disc(h, w, 160, 120, 27)  # the flanks, off the blurred rim
     assert alike[near].mean() >= 0.1
     assert not like_colour(lab, top & disc(h, w, 154, 114, 0), np.ones((h, w), bool)).any()  # 1 pixel
+
+
+def test_a_region_of_the_foods_colour_running_out_of_the_searched_crop_is_not_seeded_as_food(monkeypatch):
+    # a small food on a plate of nearly its colour that fills the view: the like-coloured plate
+    # reaches where the search stops (pieces_reach radii beyond the guess) on every side, so it
+    # is the plate, not the rest of the food, whatever the crop's size
+    import server.pipeline.tap_cut as tap_cut
+
+    seen = {}
+    real = tap_cut.grabcut
+
+    def spy(rgb, seeds, iterations, **kw):
+        seen["seeds"] = seeds.copy()
+        return real(rgb, seeds, iterations, **kw)
+
+    monkeypatch.setattr(tap_cut, "grabcut", spy)
+    rng = np.random.default_rng(0)
+    for r in (8, 30):
+        h, w = 400, 400
+        food = disc(h, w, 200, 200, r)
+        img = np.full((h, w, 3), 200.0)
+        img[food] = (205, 200, 198)
+        img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+        assert cut_at_tap(img, (200, 200), food) is not None
+        seeds = seen["seeds"]
+        ys, xs = np.nonzero(food)
+        far = int(4.0 * np.sqrt(food.sum() / np.pi))
+        g = food[max(0, ys.min() - far - 2) :, max(0, xs.min() - far - 2) :][: seeds.shape[0], : seeds.shape[1]]
+        assert not ((seeds == cv2.GC_PR_FGD) & ~g).any(), r
