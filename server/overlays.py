@@ -9,9 +9,9 @@ store the same bytes once. Keeping it is best effort: a request that drew the pi
 with it even if the database will not take it now.
 
 `overlay_thumbnail` is the picture at thumbnail size for lists: from the kept overlay when there
-is one, else drawn small (the photo decoded at a reduced scale, the masks and outlines without
-captions or a bowl's levels) and not kept, so a first look at a long list does not draw and
-store every full-size overlay.
+is one, else drawn small (a JPEG photo decoded at a reduced scale, a PNG one averaged down;
+the masks and outlines without captions or a bowl's levels) and not kept, so a first look at a
+long list does not draw and store every full-size overlay.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from sqlalchemy.orm import Session
 from core.errors import DecodeError
 from server.blobs import BlobStore
 from server.db.models import Capture, Result, ResultArtefact
-from server.pipeline.decode import decode_rgb
+from server.pipeline.decode import decode_rgb, image_format
 from server.pipeline.overlay import draw_overlay, encode_png_rgb
 from server.pipeline.working import working_size
 
@@ -129,10 +129,18 @@ def overlay_thumbnail(
         return _fit(cv2.cvtColor(_decoded(stored, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB), width)
     blob = next(b for b in capture.blobs if b.kind == "rgb")
     full_w = int(capture.metadata_json["rgb"]["width"])
-    # JPEG decodes at 1/2, 1/4 or 1/8 scale for little more than the cost of reading it; OpenCV
-    # decodes a PNG whole and then scales it down.
-    reduce = next((flag for factor, flag in _REDUCED if full_w // factor >= 2 * width), cv2.IMREAD_COLOR)
-    photo = _decoded(blobs.get(blob.sha256), reduce | cv2.IMREAD_IGNORE_ORIENTATION)
+    factor, reduce = next(((f, flag) for f, flag in _REDUCED if full_w // f >= 2 * width), (1, cv2.IMREAD_COLOR))
+    data = blobs.get(blob.sha256)
+    if image_format(data) == "jpeg":
+        # JPEG decodes at 1/2, 1/4 or 1/8 scale for little more than the cost of reading it
+        photo = _decoded(data, reduce | cv2.IMREAD_IGNORE_ORIENTATION)
+    else:
+        # OpenCV's reduced decode of a PNG decodes it whole and shrinks it bilinearly, which
+        # aliases fine texture: it is averaged down instead
+        photo = _decoded(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        if factor > 1:
+            size = (photo.shape[1] // factor, photo.shape[0] // factor)
+            photo = cv2.resize(photo, size, interpolation=cv2.INTER_AREA)
     rgb = cv2.cvtColor(photo, cv2.COLOR_BGR2RGB)
     labels_png = artefact(result, "item_labels")
     if labels_png is None:

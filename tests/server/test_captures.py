@@ -323,6 +323,28 @@ def test_a_thumbnail_is_drawn_small_without_keeping_an_overlay(api, ids, device)
     assert from_kept.shape == small.shape and np.median(np.abs(from_kept - small)) <= 3
 
 
+@pytest.mark.parametrize("ext", [".png", ".jpg"])
+def test_a_thumbnail_of_a_finely_textured_photo_is_its_average_not_an_alias(tmp_path, ext):
+    # vertical lines one pixel wide every four columns: shrunk to 1/8 bilinearly, every sample
+    # falls between the lines and the picture is black; the thumbnail is the photo's average
+    import types
+
+    from server.blobs import LocalBlobStore
+    from server.overlays import overlay_thumbnail
+
+    h, w = 1200, 1600
+    photo = np.zeros((h, w, 3), np.uint8)
+    photo[:, ::4] = 255
+    blobs = LocalBlobStore(tmp_path)
+    sha = blobs.put(cv2.imencode(ext, photo, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
+    capture = types.SimpleNamespace(
+        blobs=[types.SimpleNamespace(kind="rgb", sha256=sha)], metadata_json={"rgb": {"width": w, "height": h}}
+    )
+    small = overlay_thumbnail(blobs, lambda result, kind: None, capture, None, 160).astype(float)
+    assert small.shape == (120, 160, 3)
+    assert abs(small.mean() - 255 / 4) < 3 and small.std() < 3
+
+
 def test_an_overlay_another_request_kept_first_is_not_an_error(api, ids, device):
     from server.overlays import _keep
 
