@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 
@@ -127,6 +128,23 @@ def overlay_thumbnail(
     stored = artefact(result, "overlay")
     if stored is not None:
         return _fit(cv2.cvtColor(_decoded(stored, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB), width)
+    with _THUMBNAILS:
+        return _drawn_small(blobs, artefact, capture, result, width)
+
+
+# Thumbnails drawn at once: each decodes a photo (a PNG whole) and a full-size label image, so a
+# long list asked for at once must not decode all of them side by side. They do not take the
+# run slots, so a list does not wait behind the captures being measured.
+_THUMBNAILS = threading.BoundedSemaphore(2)
+
+
+def _drawn_small(
+    blobs: BlobStore,
+    artefact: Callable[[Result | None, str], bytes | None],
+    capture: Capture,
+    result: Result | None,
+    width: int,
+) -> np.ndarray:
     blob = next(b for b in capture.blobs if b.kind == "rgb")
     full_w = int(capture.metadata_json["rgb"]["width"])
     factor, reduce = next(((f, flag) for f, flag in _REDUCED if full_w // f >= 2 * width), (1, cv2.IMREAD_COLOR))
