@@ -64,7 +64,9 @@ class BlobStore(ABC):
         """Store bytes whole (never a partial blob visible); return their SHA-256 (hex)."""
 
     def put_many(self, datas: Sequence[bytes]) -> list[str]:
-        """`put` of each, side by side; the digests in order. Returns once every blob is stored."""
+        """`put` of each, side by side; the digests in order. Returns once every blob is stored.
+        If one write fails it raises; the others may still complete, and a blob no row names is
+        an orphan that the sweep (server/blob_gc.py) removes, as after any failed upload."""
         if len(datas) < 2:
             return [self.put(data) for data in datas]
         return list(_writers().map(self.put, datas))
