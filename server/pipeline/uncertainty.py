@@ -7,18 +7,21 @@ volume_ml_sd combines, in quadrature:
   correlated sensor error alike, whatever its correlation length, and the interpolation's own
   error with it);
 - for stereo depth, the matcher's sub-pixel disparity error (measured on the capture), which
-  moves an item's mean height by dZ = Z^2 / (f B) times its mean over the footprint: the
-  independent part averages over the matching windows it covers, a part common to the item
-  does not;
+  moves an item's mean height by dZ = Z^2 / (f B) times its mean over the footprint and
+  averages over the matching windows it covers; and an error of the item's mean height common
+  to the whole item, which does not average (the windows at its rims straddle the step down
+  to the plate, so it follows the item's relief, not the matcher's noise on flat texture);
 - the edge-position uncertainty of the boundary strip (a uniform error within a pixel);
 - the method's own error on noiseless depth (edge strips, the share of an occluded gap that is
   food, the reference under the item);
 - for an item without a label (or the generic "food"), whose edge profile is read from the depth, the share of the
   occluded gap behind its edges that is food: the profile is read from three pixels at the
-  contour, finer than any sensor resolves (a stereo matcher's window, a phone's smoothing),
-  so the share is taken as unresolved between a wall's 0 and an edge along the line of
-  sight's 1 (uniform), and the term is the RMS error of the share counted, s, about it:
-  sqrt((s - 1/2)^2 + 1/12) of the gap;
+  contour, finer than a phone's smoothed depth resolves, so on sensor depth the share is
+  taken as unresolved between a wall's 0 and an edge along the line of sight's 1 (uniform),
+  and the term is the RMS error of the share counted, s, about it: sqrt((s - 1/2)^2 + 1/12)
+  of the gap; on stereo depth the share's error was measured (the share read on stereo
+  depth against the one read on exact depth, held-out simulated captures), and the term is
+  that RMS error times the gap;
 - the shape prior's;
 - and the depth scale's, 3 x its relative sd (the shared part: the totals add it linearly).
 """
@@ -50,17 +53,22 @@ class UncertaintyParams:
         prior (bench.volume_accuracy --profiles ideal, on a seed the benchmark does not use);
     stereo_window_px : the pixels over which the stereo matcher's errors are one (its window, about
         4 pi sd_w^2): an item's mean disparity averages footprint / window independent errors;
-    stereo_common_share : and carries a part common to the whole item (edges and walls seen
-        obliquely do not average out), this many times the per-pixel sd: the median ratio of an
-        item's mean disparity error to the capture's sd on FOODCAM-rig captures of a seed the
-        stereo bench does not use."""
+    stereo_common_height_m : the sd of the error of an item's mean height common to the item
+        (rims and walls, which do not average out): the RMS over items of the mean height
+        error less its independent part, on simulated captures of FOODCAM's five models on
+        both rigs (bench.stereo_sd_parts, a seed the stereo bench does not use);
+    gap_share_sd : the sd of a share uniform on [0, 1] (sensor depth: the share unresolved);
+    stereo_gap_share_sd : on stereo depth, the RMS difference between the share read from the
+        stereo depth and the one read from exact depth on simulated captures of a seed the
+        stereo bench does not use (the exact depth's own error is in method_relative_sd)."""
 
     probes: int = 12
     min_probes: int = 4
     method_relative_sd: float = 0.015
     gap_share_sd: float = 1.0 / np.sqrt(12.0)
     stereo_window_px: float = 80.0
-    stereo_common_share: float = 1.5
+    stereo_common_height_m: float = 0.00064
+    stereo_gap_share_sd: float = 0.12
 
 
 @dataclass(frozen=True)
@@ -196,10 +204,12 @@ def item_volume(
         seen = (own > 0) & cond.valid
         z_item = float(np.median(cond.depth_m[seen])) if seen.any() else float(np.median(cond.depth_m[cond.valid]))
         n_eff = max(n_own / params.stereo_window_px, 1.0)
-        dz = st.depth_resolution_mm_at(z_item) * 1e-3 * np.sqrt(1.0 / n_eff + params.stereo_common_share**2)
-        sd_stereo = fp_m2 * dz
+        dz = st.depth_resolution_mm_at(z_item) * 1e-3
+        sd_stereo = fp_m2 * float(np.hypot(dz / np.sqrt(n_eff), params.stereo_common_height_m))
     sd_gap = 0.0
-    if integral.profile_read:
+    if integral.profile_read and st is not None:
+        sd_gap = integral.gap_m3 * params.stereo_gap_share_sd
+    elif integral.profile_read:
         # the RMS error of the share counted about a share uniform on [0, 1]
         sd_gap = integral.gap_m3 * float(np.hypot(integral.gap_share_mean - 0.5, params.gap_share_sd))
     sd_geom_m3 = float(
