@@ -276,3 +276,18 @@ def test_item_regions_are_the_items_largest_share_of_each_stereo_pixel():
     got = item_regions(masks, K, rgb)
     assert got.shape == (K.height, K.width) and np.array_equal(got, want)
     assert (got > 0).any() and not (got == 6).any()
+
+
+def test_a_label_free_stereo_item_sd_covers_its_error():
+    # Without a label the box's gap share is read from the stereo depth; the sd carries that
+    # share's measured error and the item-wide height error, and covers the volume's error.
+    box = Box(lo=(-0.03, -0.025, 0.0), hi=(0.03, 0.025, 0.03))
+    left, right, _, idx, pose = _pair([box])
+    inputs = CaptureInputs(
+        rgb=np.zeros((240, 320, 3), np.uint8),
+        rgb_intrinsics=K,
+        gravity=pose.gravity_camera(),
+        stereo=StereoPair(left=left, right=right, intrinsics=K, baseline_m=BASELINE),
+    )
+    item = measure_scene(inputs, [idx == 0], [None]).items[0]
+    assert abs(item.volume_ml - 90.0) < 2.0 * item.volume_ml_sd
