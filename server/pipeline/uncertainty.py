@@ -67,7 +67,7 @@ class UncertaintyParams:
     method_relative_sd: float = 0.015
     gap_share_sd: float = 1.0 / np.sqrt(12.0)
     stereo_window_px: float = 80.0
-    stereo_common_height_m: float = 0.00064
+    stereo_common_height_m: float = 0.00066
     stereo_gap_share_sd: float = 0.12
 
 
