@@ -150,6 +150,9 @@ def report(rig: StereoRig, fill: str, rows: list[dict], failed: list[dict]) -> N
             f"{in1:>6.0f} {in2:>6.0f} {np.mean([r['cov_food'] for r in rows]):>5.3f} "
             f"{np.mean([r['cov_tray'] for r in rows]):>5.3f} {np.mean([r['matched_food'] for r in rows]):>6.3f}"
         )
+    if rows:
+        z_err = np.array([(r["est"] - r["truth"]) / r["sd"] for r in rows])
+        print(f"RMS(error / reported sd): {np.sqrt(np.mean(z_err**2)):.2f} (a calibrated sd gives 1)")
     d = np.array([r["disp_sd"] for r in rows])
     z = np.array([r["dz_mm"] for r in rows])
     t = np.array([r["t"] for r in rows]) * 1000
