@@ -26,6 +26,7 @@ food and the tray, the matcher's measured disparity sd and the depth resolution 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections import defaultdict
@@ -61,6 +62,18 @@ def trial_capture(rig: StereoRig, tr: F.Trial, yaw: float, models: dict):
         yaw_rad=yaw,
         pattern_seed=DEVICE_PATTERN_SEED,
         texture_seed=tr.scene_seed,
+    )
+
+
+def with_true_depth(cap, inp):
+    """The trial's inputs with the simulator's exact depth in place of the stereo pair (the
+    matcher's error taken out), on the rectified left camera."""
+    return dataclasses.replace(
+        inp,
+        stereo=None,
+        depth_m=cap.depth_truth_m.astype(np.float32),
+        depth_intrinsics=inp.stereo.intrinsics,
+        depth_step_m=0.0,
     )
 
 

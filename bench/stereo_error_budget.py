@@ -31,7 +31,7 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from bench.machine import describe
-from bench.stereo_accuracy import trial_capture
+from bench.stereo_accuracy import trial_capture, with_true_depth
 from client_sim import foodcam_models as F
 from client_sim.ir_camera import FOODCAM, PHONE
 from server.pipeline.depth import depth_source
@@ -47,13 +47,7 @@ def measure(rig, tr, yaw: float, models: dict) -> dict:
     item = cap.truth["items"][0]
     truth = item["volume_ml"]
     mask = inp.masks == item["mask_index"]
-    exact = dataclasses.replace(
-        inp,
-        stereo=None,
-        depth_m=cap.depth_truth_m.astype(np.float32),
-        depth_intrinsics=inp.stereo.intrinsics,
-        depth_step_m=0.0,
-    )
+    exact = with_true_depth(cap, inp)
 
     def err(x, plate=True):
         x = x if plate else dataclasses.replace(x, reference=Reference())

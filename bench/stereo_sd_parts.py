@@ -25,7 +25,6 @@ exact one.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from contextlib import contextmanager
 
@@ -34,7 +33,7 @@ from tqdm import tqdm
 
 import server.pipeline.run as run_mod
 from bench.machine import describe
-from bench.stereo_accuracy import trial_capture
+from bench.stereo_accuracy import trial_capture, with_true_depth
 from client_sim import foodcam_models as F
 from client_sim.ir_camera import FOODCAM, PHONE
 from server.pipeline.run import measure_scene
@@ -63,13 +62,7 @@ def measure(rig, tr, yaw: float, models: dict, window_px: float) -> dict:
     item = cap.truth["items"][0]
     truth_ml = item["volume_ml"]
     mask = inp.masks == item["mask_index"]
-    exact = dataclasses.replace(
-        inp,
-        stereo=None,
-        depth_m=cap.depth_truth_m.astype(np.float32),
-        depth_intrinsics=inp.stereo.intrinsics,
-        depth_step_m=0.0,
-    )
+    exact = with_true_depth(cap, inp)
     seen: list = []
     with recording(seen):
         v_st = measure_scene(inp, [mask], [None]).items[0].volume_ml

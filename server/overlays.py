@@ -116,6 +116,12 @@ def _keep(session: Session, blobs: BlobStore, result: Result, data: bytes) -> No
         log.info("overlay of result %s not kept (%s): it is drawn again next time", result.id, type(exc).__name__)
 
 
+# Thumbnails drawn at once: each decodes a photo (a PNG whole) and a full-size label image, so a
+# long list asked for at once must not decode all of them side by side. They do not take the
+# run slots, so a list does not wait behind the captures being measured.
+_THUMBNAILS = threading.BoundedSemaphore(2)
+
+
 def overlay_thumbnail(
     blobs: BlobStore,
     artefact: Callable[[Result | None, str], bytes | None],
@@ -129,44 +135,28 @@ def overlay_thumbnail(
     if stored is not None:
         return _fit(cv2.cvtColor(_decoded(stored, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB), width)
     with _THUMBNAILS:
-        return _drawn_small(blobs, artefact, capture, result, width)
-
-
-# Thumbnails drawn at once: each decodes a photo (a PNG whole) and a full-size label image, so a
-# long list asked for at once must not decode all of them side by side. They do not take the
-# run slots, so a list does not wait behind the captures being measured.
-_THUMBNAILS = threading.BoundedSemaphore(2)
-
-
-def _drawn_small(
-    blobs: BlobStore,
-    artefact: Callable[[Result | None, str], bytes | None],
-    capture: Capture,
-    result: Result | None,
-    width: int,
-) -> np.ndarray:
-    blob = next(b for b in capture.blobs if b.kind == "rgb")
-    full_w = int(capture.metadata_json["rgb"]["width"])
-    factor, reduce = next(((f, flag) for f, flag in _REDUCED if full_w // f >= 2 * width), (1, cv2.IMREAD_COLOR))
-    data = blobs.get(blob.sha256)
-    if image_format(data) == "jpeg":
-        # JPEG decodes at 1/2, 1/4 or 1/8 scale for little more than the cost of reading it
-        photo = _decoded(data, reduce | cv2.IMREAD_IGNORE_ORIENTATION)
-    else:
-        # OpenCV's reduced decode of a PNG decodes it whole and shrinks it bilinearly, which
-        # aliases fine texture: it is averaged down instead
-        photo = _decoded(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-        if factor > 1:
-            size = (photo.shape[1] // factor, photo.shape[0] // factor)
-            photo = cv2.resize(photo, size, interpolation=cv2.INTER_AREA)
-    rgb = cv2.cvtColor(photo, cv2.COLOR_BGR2RGB)
-    labels_png = artefact(result, "item_labels")
-    if labels_png is None:
-        return _fit(rgb, width)
-    labels = _decoded(labels_png, cv2.IMREAD_UNCHANGED)
-    h, w = rgb.shape[:2]
-    labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
-    return _fit(draw_overlay(rgb, labels, list(result.body.get("items", [])), captions=False), width)
+        blob = next(b for b in capture.blobs if b.kind == "rgb")
+        full_w = int(capture.metadata_json["rgb"]["width"])
+        factor, reduce = next(((f, flag) for f, flag in _REDUCED if full_w // f >= 2 * width), (1, cv2.IMREAD_COLOR))
+        data = blobs.get(blob.sha256)
+        if image_format(data) == "jpeg":
+            # JPEG decodes at 1/2, 1/4 or 1/8 scale for little more than the cost of reading it
+            photo = _decoded(data, reduce | cv2.IMREAD_IGNORE_ORIENTATION)
+        else:
+            # OpenCV's reduced decode of a PNG decodes it whole and shrinks it bilinearly, which
+            # aliases fine texture: it is averaged down instead
+            photo = _decoded(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+            if factor > 1:
+                size = (photo.shape[1] // factor, photo.shape[0] // factor)
+                photo = cv2.resize(photo, size, interpolation=cv2.INTER_AREA)
+        rgb = cv2.cvtColor(photo, cv2.COLOR_BGR2RGB)
+        labels_png = artefact(result, "item_labels")
+        if labels_png is None:
+            return _fit(rgb, width)
+        labels = _decoded(labels_png, cv2.IMREAD_UNCHANGED)
+        h, w = rgb.shape[:2]
+        labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
+        return _fit(draw_overlay(rgb, labels, list(result.body.get("items", [])), captions=False), width)
 
 
 _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
