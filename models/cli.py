@@ -83,6 +83,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "come on the mask features' grid and the server resizes the ones it keeps, which is several times faster",
     )
     p.add_argument(
+        "--score-floor",
+        type=float,
+        default=0.1,
+        help="the graph leaves out detections scoring below this (their masks are not computed; those above "
+        "come out unchanged); 0 keeps all. Keep it below the server's lowest threshold (0.1 by default)",
+    )
+    p.add_argument(
         "--val-sim",
         type=Path,
         help="validation cache (not the test scenes): choose the score threshold on it and write it into the metadata",
@@ -224,7 +231,14 @@ def cmd_export(args) -> int:
         or f"foodseg-{ckpt['data']['fingerprint']}-{ckpt.get('iterations_done', ckpt['train']['iterations'])}it"
     )
     extra = {"training": json.dumps({"data": ckpt["data"], "train": ckpt["train"], "seconds": ckpt["seconds"]})}
-    export_onnx(net, args.out, model_version=version, extra_metadata=extra, full_size_masks=args.full_size_masks)
+    export_onnx(
+        net,
+        args.out,
+        model_version=version,
+        extra_metadata=extra,
+        full_size_masks=args.full_size_masks,
+        score_floor=args.score_floor,
+    )
     print(f"exported {args.out} ({args.out.stat().st_size / 1e6:.2f} MB), version {version}, onnxruntime matches torch")
     if args.val_sim:
         from models.data import read_sim_cache

@@ -55,18 +55,21 @@ def export_onnx(
     check_size: tuple[int, int] = (480, 640),
     atol: float = 1e-3,
     full_size_masks: bool = False,
+    score_floor: float = 0.0,
 ) -> Path:
     """Trace `net` with its post-processing into `out_path` and verify it with onnxruntime.
 
     check_size : (H, W) of the random test image used for the torch-vs-onnxruntime check.
     full_size_masks : masks at the input's (H, W), as a torchvision export gives them; by default
         they come on the mask features' grid and OnnxSegmenter resizes the ones it keeps.
+    score_floor : the graph leaves out detections scoring below it (written as metadata
+        `score_floor`; OnnxSegmenter never asks for fewer); 0 keeps all `max_detections` rows.
     Raises RuntimeError if the two disagree by more than `atol` on scores or masks.
     """
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     cfg = net.cfg
-    wrapper = FoodSegExport(net, full_size_masks=full_size_masks).eval()
+    wrapper = FoodSegExport(net, full_size_masks=full_size_masks, score_floor=score_floor).eval()
     example = torch.rand(3, cfg.input_h, cfg.input_w, generator=torch.Generator().manual_seed(0))
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter (dynamo=False) is deprecated but traces this graph exactly.
@@ -79,7 +82,8 @@ def export_onnx(
             output_names=list(output_names(cfg)),
             dynamic_axes={
                 "image": {1: "height", 2: "width"},
-                **({"masks": {2: "height", 3: "width"}} if full_size_masks else {}),
+                **{name: {0: "detections"} for name in output_names(cfg)},
+                "masks": {0: "detections", **({2: "height", 3: "width"} if full_size_masks else {})},
             },
             opset_version=17,
             dynamo=False,
@@ -92,6 +96,7 @@ def export_onnx(
         "input_size": json.dumps([cfg.input_h, cfg.input_w]),
         "input_format": "float32 (3, H, W) RGB in 0..1, any H and W",
         "mask_size": "input" if full_size_masks else "features",
+        **({"score_floor": repr(float(score_floor))} if score_floor > 0 else {}),
         "config": cfg.to_json(),
         "architecture": "FoodSeg: CenterNet heatmap + CondInst dynamic masks, Matrix NMS in graph"
         + (", class-agnostic detection with a mask-pooled food classifier" if cfg.agnostic else ""),

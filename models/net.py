@@ -275,13 +275,16 @@ class FoodSegExport(nn.Module):
         export gives them; otherwise on the mask features' own grid (stride 2 of the internal
         resolution), which the caller resizes for the few detections it keeps. Upsampling all
         `max_detections` masks to the input's size is most of the graph's time and memory.
+    score_floor : detections whose peak scores below it are left out (0 = keep all
+        `max_detections`); those above come out exactly as without the floor.
     """
 
-    def __init__(self, net: FoodSegNet, *, full_size_masks: bool = False) -> None:
+    def __init__(self, net: FoodSegNet, *, full_size_masks: bool = False, score_floor: float = 0.0) -> None:
         super().__init__()
         self.net = net.eval()
         self.cfg = net.cfg
         self.full_size_masks = bool(full_size_masks)
+        self.score_floor = float(score_floor)
         if self.cfg.agnostic:  # constants of the graph, built once (not traced as Python values)
             for name, t in zip(("named_ids", "detect_ids", "to_labels"), label_maps(self.cfg)):
                 self.register_buffer(name, t, persistent=False)
@@ -294,6 +297,13 @@ class FoodSegExport(nn.Module):
         c, h4, w4 = heat.shape
         peaks = heat * (F.max_pool2d(heat.unsqueeze(0), 3, 1, 1)[0] == heat).to(heat.dtype)
         scores, idx = torch.topk(peaks.reshape(-1), cfg.max_detections)
+        if self.score_floor > 0:
+            # Matrix NMS only lowers a score, and only by a better-scored detection, so a peak
+            # below the floor can neither be reported nor lower one that is: its mask is not
+            # computed. The best peak always stays, so no output is empty.
+            rank = torch.arange(scores.shape[0])
+            kept = torch.nonzero((scores >= self.score_floor) | (rank == 0))[:, 0]
+            scores, idx = scores[kept], idx[kept]
         cls = torch.div(idx, h4 * w4, rounding_mode="floor")
         loc = idx - cls * (h4 * w4)
         py = torch.div(loc, w4, rounding_mode="floor")

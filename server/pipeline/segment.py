@@ -177,6 +177,18 @@ class OnnxSegmenter:
         else:
             self.score_threshold, self.score_threshold_source = DEFAULT_SCORE_THRESHOLD, "default"
 
+        self.score_floor = self._read_floor(meta.get("score_floor"))
+        if min(self.score_threshold, self.alternative_threshold) < self.score_floor:
+            log.warning(
+                "segmenter %s leaves out detections scoring below %.3g in its graph, so thresholds below that "
+                "(score %.3g, alternative %.3g) act as %.3g; re-export it with a lower --score-floor",
+                self.path.name,
+                self.score_floor,
+                self.score_threshold,
+                self.alternative_threshold,
+                self.score_floor,
+            )
+
         inputs = self._session.get_inputs()
         if len(inputs) != 1:
             raise ModelError(f"segmenter {self.path} has {len(inputs)} inputs; the contract is one `image` (3, H, W)")
@@ -211,6 +223,21 @@ class OnnxSegmenter:
             raise ModelError(
                 f"segmenter {self.path} has metadata score_threshold={text!r}; it must be a number in 0..1 "
                 "(fix the file's metadata, or set FOODVOL_SCORE_THRESHOLD to override it)"
+            )
+        return value
+
+    def _read_floor(self, text: str | None) -> float:
+        """The metadata's `score_floor`: the graph leaves out detections scoring below it."""
+        if text is None:
+            return 0.0
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not 0.0 <= value <= 1.0:
+            raise ModelError(
+                f"score_floor {text!r} in the metadata of {self.path.name} is not a number in 0..1; "
+                "re-export the model or remove the key"
             )
         return value
 

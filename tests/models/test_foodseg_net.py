@@ -123,6 +123,27 @@ def test_export_matches_torch_at_another_size(tmp_path, full_size_masks):
     np.testing.assert_allclose(got[3], ref[3], atol=1e-4)
 
 
+def test_score_floor_leaves_out_low_peaks_and_changes_nothing_above_it(tmp_path):
+    torch.manual_seed(5)
+    net = FoodSegNet(SMALL).eval()
+    full = export_onnx(net, tmp_path / "full.onnx", model_version="v", check_size=(60, 80))
+    image = torch.rand(3, 96, 128, generator=torch.Generator().manual_seed(6)).numpy()
+    names = ["boxes", "labels", "scores", "masks"]
+    ref = ort.InferenceSession(str(full), providers=["CPUExecutionProvider"]).run(names, {"image": image})
+    floor = float(np.sort(ref[2])[len(ref[2]) // 2])  # about half the rows fall below it
+    floored = export_onnx(net, tmp_path / "floor.onnx", model_version="v", check_size=(60, 80), score_floor=floor)
+    sess = ort.InferenceSession(str(floored), providers=["CPUExecutionProvider"])
+    assert float(sess.get_modelmeta().custom_metadata_map["score_floor"]) == floor
+    got = sess.run(names, {"image": image})
+    # The floored graph's rows are the unfloored graph's first ones (both in peak order), to
+    # float32 rounding; every row it leaves out scores below the floor there too.
+    n = len(got[2])
+    assert 0 < n < len(ref[2])
+    for a, b in zip(ref, got):
+        np.testing.assert_allclose(b, a[:n], atol=1e-5)
+    assert (ref[2][n:] < floor).all()
+
+
 def test_rle_decoding_uncompressed_and_compressed():
     # Column-major runs 0,1 alternating: 3 zeros, 2 ones, 1 zero -> a 3x2 image.
     m = rle_decode([3, 2, 1], 3, 2)

@@ -272,6 +272,23 @@ def test_score_threshold_comes_from_the_model_unless_given(tmp_path):
         OnnxSegmenter(path, score_threshold=-0.1)
 
 
+def test_a_models_score_floor_is_read_and_a_lower_threshold_warned(tmp_path, caplog):
+    from models.export import set_metadata
+
+    path = constant_model(tmp_path / "f.onnx", [(cls("rice"), 0.9, disc(30, 40, 12))])
+    set_metadata(path, {"score_floor": "0.1"})
+    with caplog.at_level("WARNING", logger="server.pipeline.segment"):
+        assert OnnxSegmenter(path, score_threshold=0.3).score_floor == 0.1
+    assert not caplog.records
+    with caplog.at_level("WARNING", logger="server.pipeline.segment"):
+        OnnxSegmenter(path, score_threshold=0.3, alternative_threshold=0.05)
+    assert "below 0.1" in caplog.text and "--score-floor" in caplog.text
+    for bad in ("low", "nan", "2"):
+        set_metadata(path, {"score_floor": bad})
+        with pytest.raises(ModelError, match="score_floor.*0..1"):
+            OnnxSegmenter(path)
+
+
 def test_settings_score_threshold_defaults_to_the_models(monkeypatch):
     from server.settings import Settings
 
