@@ -72,7 +72,8 @@ def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: 
     where : (h, w) bool, the unknown pixels to fill (default: all unknown pixels).
     The filled values are the discrete harmonic (Laplace) interpolant: every filled pixel is
     the mean of its same-region 4-neighbours, solved exactly as one linear system (symmetric
-    positive definite and banded in row-major order, so a banded Cholesky solves it).
+    positive definite and banded when numbered along the window's longer side, so a banded
+    Cholesky solves it).
     A connected group of pixels with no known pixel of its region around it stays NaN.
     """
     h, w = z_m.shape
@@ -84,6 +85,9 @@ def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: 
     rows, cols = np.flatnonzero(todo.any(axis=1)), np.flatnonzero(todo.any(axis=0))
     y0, y1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, h)
     x0, x1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, w)
+    if y1 - y0 < x1 - x0:
+        # Numbered column by column, the system's band is the window's height instead of its width.
+        return np.ascontiguousarray(fill_heights(z_m.T, known.T, region.T, todo.T).T)
     win = (slice(y0, y1), slice(x0, x1))
     T, K, R, Z = todo[win], known[win], region[win], z_m[win]
     hh, ww = T.shape
@@ -127,7 +131,7 @@ def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: 
         i, j = new[i[keep]], new[j[keep]]
         band = int((j - i).max()) if len(i) else 0
         b = rhs[solvable]
-        if m * (band + 1) ** 2 <= 2e6:
+        if m * (band + 1) ** 2 <= 1e8:  # beyond that SuperLU's fill-reducing order wins
             ab = np.zeros((band + 1, m))
             ab[band] = diag[solvable]
             ab[band + i - j, j] = -1.0
