@@ -1,15 +1,18 @@
 """Capture ingest: validate an upload completely, then store it once.
 
     ingest_capture()   parse and check the metadata, decode every part (the decode stage), then
-                       store the capture row and its blobs in one commit (state `queued`);
-                       idempotent on (study_id, device_id, capture_id)
+                       store the capture row and its blobs in one commit (state `queued`, or
+                       already claimed by the run that follows); idempotent on (study_id,
+                       device_id, capture_id)
     submit_capture()   POST /v1/captures: ingest, process in process when the server does
                        (embedded default), and record the first final answer (201), which a
                        retry with the same key gets again byte for byte (API.md); a retry of a
                        capture not yet measured gets its state, and in process runs it if its
                        run died (queued, or its lease ended)
 
-A rejected request stores nothing.
+A rejected request stores nothing. Nothing is answered before what it reports is on disk: an
+inline run's capture commits with its claim without waiting for the disk, and the commit of its
+outcome, with the answer, waits for both (server/db/session.py, DEFER_SYNC).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from core.metadata import CaptureMetadata, check_text
 from server.auth import Principal, capture_study
 from server.blobs import BlobStore, strip_metadata
 from server.db.models import Capture, CaptureBlob, utc
+from server.db.session import DEFER_SYNC
 from server.pipeline.decode import PARTS, Limits, content_type_of, decode_capture
 from server.pipeline.inputs import CaptureInputs
 from server.processing import Processor, resolve_reference
@@ -138,17 +142,22 @@ def request_fingerprint(doc: dict, parts: dict[str, bytes]) -> str:
 # Called with the session and the new capture's id after its rows are flushed and before the
 # commit: work that must commit with the capture or not at all (its job in the queue).
 Enqueue = Callable[[Session, str], object]
+# Called with the new capture before its commit, to claim it for a run that follows at once
+# (Processor.claim_new); returns the run.
+Claim = Callable[[Capture], str]
 
 
 @dataclass(frozen=True)
 class IngestOutcome:
     """capture_pk : the stored capture; replayed : it was stored by an earlier request;
-    inputs : the decoded capture (None for a replay), for an inline run without decoding again."""
+    inputs : the decoded capture (None for a replay), for an inline run without decoding again;
+    run : the run it was claimed for (with claim)."""
 
     capture_pk: str
     replayed: bool
     inputs: CaptureInputs | None = None
     decode_ms: float | None = None
+    run: str | None = None
 
 
 def ingest_capture(
@@ -160,12 +169,15 @@ def ingest_capture(
     idempotency_key: str | None,
     limits: Limits,
     enqueue: Enqueue | None = None,
+    claim: Claim | None = None,
 ) -> IngestOutcome:
     """Validate a capture completely, then store it (row + blobs) in one commit.
 
     The blobs are written first (content-addressed, each whole or absent), then the rows and,
     with enqueue, the capture's job commit in one transaction: a crash before the commit leaves
-    at most unreferenced blobs, which the orphan sweep removes (server/blob_gc.py).
+    at most unreferenced blobs, which the orphan sweep removes (server/blob_gc.py). With claim,
+    the capture commits claimed by the run that claim returns (a crash after the commit leaves
+    it to be claimed again once that lease ends, as a run that dies does).
 
     A retry (same device_id and capture_id, same bytes) returns the stored capture; the same
     key with different bytes is IdempotencyConflict. Nothing is stored for a rejected request.
@@ -222,6 +234,7 @@ def ingest_capture(
         capture.blobs.append(
             CaptureBlob(kind=name, sha256=sha, size_bytes=len(data), content_type=content_type_of(data))
         )
+    run = claim(capture) if claim is not None else None
     session.add(capture)
     try:
         if enqueue is not None:
@@ -235,7 +248,7 @@ def ingest_capture(
         if existing is None:
             raise
         return IngestOutcome(existing, replayed=True)
-    return IngestOutcome(capture.id, replayed=False, inputs=inputs, decode_ms=decode_ms)
+    return IngestOutcome(capture.id, replayed=False, inputs=inputs, decode_ms=decode_ms, run=run)
 
 
 def _existing(session: Session, study_id: str, device_id: str, capture_id: str, fingerprint: str) -> str | None:
@@ -276,28 +289,62 @@ def submit_capture(
     enqueue: Enqueue | None = None,
 ) -> Answer:
     """Ingest (decoding under one of the processor's run slots), process in process if the
-    server does (the decoded inputs go straight to the pipeline), and answer; the first final
-    answer is stored with the capture for its retries.
+    server does (the decoded inputs go straight to the pipeline, in the same slot), and answer;
+    the first final answer is stored with the capture for its retries.
     enqueue : the job queue's defer (server/queue.py): the capture is left to a worker (202)."""
-    with processor.slot(), session_factory() as session:
-        outcome = ingest_capture(
-            session, blobs, principal, upload.metadata_raw, upload.parts, upload.idempotency_key, limits, enqueue
-        )
-    if process_inline and enqueue is None:
+    inline = process_inline and enqueue is None
+    answered: list[dict] = []
+
+    def first_answer(session: Session, capture: Capture) -> None:
+        # In the run's last transaction: the answer is durable with the result it reports.
+        if capture.first_response_json is None:
+            body = _body(capture)
+            capture.first_response_json, capture.first_response_status = body, 201
+            answered.append(body)
+
+    with processor.slot():
+        # An inline run's capture commits with its claim, not waiting for the disk: the run's
+        # last commit, which does, precedes any answer (or the barrier below does).
+        with session_factory(info={DEFER_SYNC: inline}) as session:
+            outcome = ingest_capture(
+                session,
+                blobs,
+                principal,
+                upload.metadata_raw,
+                upload.parts,
+                upload.idempotency_key,
+                limits,
+                enqueue,
+                processor.claim_new if inline else None,
+            )
+        if outcome.run is not None:
+            processor.run_claimed(outcome.capture_pk, outcome.run, outcome.inputs, outcome.decode_ms, first_answer)
+    if inline and outcome.run is None:
         try:
-            # A first post runs its capture; a retry runs it only if its run died (queued
-            # after a crash, or its lease ended): process() claims exactly, or leaves it.
-            processor.process(outcome.capture_pk, inputs=outcome.inputs, decode_ms=outcome.decode_ms)
+            # A retry runs its capture only if its run died (queued after a crash, or its lease
+            # ended): process() claims exactly, or leaves it.
+            processor.process(outcome.capture_pk, settle=first_answer)
         except Conflict:
             pass  # a live run holds it (e.g. the first post while its retry arrives): its state so far
+    if answered:
+        return Answer(201, answered[0], outcome.capture_pk, outcome.replayed)
     with session_factory() as session:
         capture = session.get(Capture, outcome.capture_pk)
         if outcome.replayed and capture.first_response_json is not None:
             return Answer(capture.first_response_status, capture.first_response_json, capture.id, True)
         final = capture.status in ("done", "failed")
-        body = CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json")
+        body = _body(capture)
         if final:
             capture.first_response_json, capture.first_response_status = body, 201
             session.commit()
+        elif inline:
+            # Not settled (a live run holds it, or this one lost its lease): its ingest may not
+            # be on disk yet, and a commit that waits for the disk puts it there before the 202.
+            capture.updated_at = datetime.now(UTC)
+            session.commit()
         # Not measured yet (queued for a worker, or a run in progress): the state so far, 202.
         return Answer(201 if final else 202, body, capture.id, outcome.replayed)
+
+
+def _body(capture: Capture) -> dict:
+    return CaptureOut.model_validate(capture_out(capture)).model_dump(mode="json")

@@ -14,7 +14,9 @@ capture, or one whose lease ended, and records who holds it (`claimed_by`) and u
 renewing, and the capture is claimed again once the lease ends (`reclaim()` puts it back in the
 queue; `process_queued()` takes it). A `done` or `failed` capture is never claimed again except
 by an explicit reprocess (`again=True`). A run stores its result only while it still holds the
-lease, so a run that lost its lease (e.g. paused past it) cannot store a second result.
+lease, so a run that lost its lease (e.g. paused past it) cannot store a second result. An
+ingest that runs its capture at once claims it in the capture's own first commit (`claim_new`)
+and runs it under the slot it decoded in (`run_claimed`).
 Concurrent runs are bounded by a semaphore (`slot()`), sized from the memory one run needs.
 """
 
@@ -55,6 +57,9 @@ log = logging.getLogger(__name__)
 # (killed, frozen) for a whole lease.
 DEFAULT_LEASE_S = 60.0
 PipelineFn = Callable[[CaptureInputs], PipelineOutput]
+# Called with the session and the capture in the transaction that settles a run (done or
+# failed), before its commit: work that must be durable with the outcome (the first answer).
+Settle = Callable[[Session, Capture], object]
 # Label images are long runs of one value, which deflate packs alone: PNG's per-row filter
 # search costs several times the compression and gains nothing on them.
 _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
@@ -170,26 +175,54 @@ class Processor:
         decode_ms: float | None = None,
         *,
         again: bool = False,
+        settle: Settle | None = None,
     ) -> str:
         """Claim the capture and run it: queued (or lease ended) -> processing -> done | failed.
         Returns the capture's status afterwards.
 
         inputs : the capture already decoded (by the ingest, which took decode_ms), else
         decoded from its blobs. again : also run a done or failed capture (a reprocess);
-        without it such a capture is left as it is and its status returned. Conflict if a run
-        of this capture holds a live lease; NotFound if there is no such capture.
+        without it such a capture is left as it is and its status returned. settle : called in
+        the transaction that stores this run's outcome, if it does. Conflict if a run of this
+        capture holds a live lease; NotFound if there is no such capture.
         """
         with self.slot():
             run = self._claim(capture_pk, again=again)
             if run is None:
                 return self._status(capture_pk)
-            return self._run(capture_pk, run, inputs, decode_ms)
+            return self._run(capture_pk, run, inputs, decode_ms, settle)
+
+    def claim_new(self, capture: Capture) -> str:
+        """Claim a capture being stored, before its first commit: it is committed already held
+        by a new run (as `_claim` would leave it, without a commit of its own). Returns the run,
+        for `run_claimed`."""
+        now = datetime.now(UTC)
+        run = self._run_id()
+        capture.status, capture.claimed_by = "processing", run
+        capture.lease_until = now + timedelta(seconds=self.lease_s)
+        return run
+
+    def run_claimed(
+        self, capture_pk: str, run: str, inputs: CaptureInputs, decode_ms: float, settle: Settle | None = None
+    ) -> str:
+        """Run a capture claimed by `claim_new`, in the slot the caller holds (that of its decode)."""
+        return self._run(capture_pk, run, inputs, decode_ms, settle)
+
+    def _run_id(self) -> str:
+        return f"{self.holder}/{uuid.uuid4().hex[:12]}"
 
     def _status(self, capture_pk: str) -> str:
         with self.session_factory() as session:
             return session.scalar(select(Capture.status).where(Capture.id == capture_pk))
 
-    def _run(self, capture_pk: str, run: str, inputs: CaptureInputs | None, decode_ms: float | None) -> str:
+    def _run(
+        self,
+        capture_pk: str,
+        run: str,
+        inputs: CaptureInputs | None,
+        decode_ms: float | None,
+        settle: Settle | None = None,
+    ) -> str:
         timings: dict[str, float] = {} if decode_ms is None else {"decode": decode_ms}
         with self._heartbeat(capture_pk, run):
             try:
@@ -201,7 +234,7 @@ class Processor:
                 output = self.pipeline(inputs)
                 inputs = None  # the arrays may go before the result is encoded
                 timings.update(output.timings_ms)
-                if not self._store_success(capture_pk, run, output, timings):
+                if not self._store_success(capture_pk, run, output, timings, settle):
                     return self._status(capture_pk)
                 log.info(
                     "capture %s done: %d items, %s",
@@ -217,7 +250,7 @@ class Processor:
                 else:
                     code, message = "internal_error", f"{type(exc).__name__}: {exc}"
                     log.exception("capture %s failed with an unexpected error", capture_pk)
-                if not self._store_failure(capture_pk, run, code, message, timings):
+                if not self._store_failure(capture_pk, run, code, message, timings, settle):
                     return self._status(capture_pk)
                 return "failed"
 
@@ -229,7 +262,7 @@ class Processor:
         for a done/failed capture (without `again`). strict: Conflict/NotFound when another run
         holds it or it does not exist; otherwise None for those too."""
         now = datetime.now(UTC)
-        run = f"{self.holder}/{uuid.uuid4().hex[:12]}"
+        run = self._run_id()
         claimable = or_(Capture.status == "queued", self._lease_ended(now))
         if again:
             claimable = or_(claimable, Capture.status.in_(("done", "failed")))
@@ -352,7 +385,9 @@ class Processor:
         current = session.scalar(select(func.max(Result.version)).where(Result.capture_pk == capture_pk))
         return (current or 0) + 1
 
-    def _store_success(self, capture_pk: str, run: str, output: PipelineOutput, timings: dict[str, float]) -> bool:
+    def _store_success(
+        self, capture_pk: str, run: str, output: PipelineOutput, timings: dict[str, float], settle: Settle | None
+    ) -> bool:
         """Store the run's result if it still holds the lease; False if it lost it."""
         t0 = time.perf_counter()
         encoded = encode_artefacts(output)
@@ -400,11 +435,16 @@ class Processor:
             capture.error_code = capture.error_message = None
             capture.claimed_by = capture.lease_until = None
             capture.current_result_id = result.id
+            session.expire(capture, ["current_result"])  # loaded again from the identity map
             on_new_result(session, capture, result)  # corrections that still apply carry over
+            if settle is not None:
+                settle(session, capture)
             session.commit()
         return True
 
-    def _store_failure(self, capture_pk: str, run: str, code: str, message: str, timings: dict[str, float]) -> bool:
+    def _store_failure(
+        self, capture_pk: str, run: str, code: str, message: str, timings: dict[str, float], settle: Settle | None
+    ) -> bool:
         with self.session_factory() as session:
             capture = self._hold(session, capture_pk, run)
             if capture is None:
@@ -423,6 +463,8 @@ class Processor:
             capture.status = "failed"
             capture.error_code, capture.error_message = code, message
             capture.claimed_by = capture.lease_until = None
+            if settle is not None:
+                settle(session, capture)
             session.commit()
         return True
 

@@ -2,6 +2,12 @@
 
 SQLite (the embedded default) runs in WAL mode with synchronous=FULL, so a committed
 capture survives a power cut; PostgreSQL is used as given by its URL.
+
+A session opened with info={DEFER_SYNC: True} commits without waiting for the disk
+(SQLite synchronous=NORMAL, PostgreSQL synchronous_commit=off): the commit survives the death of
+the process, not a power cut, until the next commit that does wait, which makes every earlier
+one durable with it (both write one log in order). Use it only where such a commit follows
+before anyone is told of the first; every other session waits for the disk.
 """
 
 from __future__ import annotations
@@ -17,6 +23,11 @@ log = logging.getLogger(__name__)
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 
+DEFER_SYNC = "defer_sync"
+# Set on a pooled SQLite connection's record while its synchronous setting is lowered.
+_SYNC_LOWERED = "synchronous_lowered"
+
+
 def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA journal_mode=WAL")
@@ -24,6 +35,28 @@ def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute("PRAGMA busy_timeout=30000")
     cursor.close()
+
+
+def _restore_full_sync(dbapi_connection, connection_record, connection_proxy) -> None:
+    """On checkout, before any transaction: a connection a deferred session lowered waits for
+    the disk again."""
+    if connection_record.info.get(_SYNC_LOWERED):
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA synchronous=FULL")
+        cursor.close()
+        del connection_record.info[_SYNC_LOWERED]
+
+
+def _defer_sync(session: Session, transaction, connection) -> None:
+    """At the start of a DEFER_SYNC session's transaction (SQLite: before its first write opens
+    one, as PRAGMA synchronous cannot change inside a transaction)."""
+    if not session.info.get(DEFER_SYNC):
+        return
+    if connection.dialect.name == "sqlite":
+        connection.connection.info[_SYNC_LOWERED] = True
+        connection.exec_driver_sql("PRAGMA synchronous=NORMAL")
+    elif connection.dialect.name == "postgresql":
+        connection.exec_driver_sql("SET LOCAL synchronous_commit = off")
 
 
 def make_engine(url: str) -> Engine:
@@ -34,6 +67,7 @@ def make_engine(url: str) -> Engine:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)
+        event.listen(engine, "checkout", _restore_full_sync)
         return engine
     if url.startswith("postgresql://"):
         url = "postgresql+psycopg://" + url[len("postgresql://") :]
@@ -41,7 +75,9 @@ def make_engine(url: str) -> Engine:
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:
-    return sessionmaker(engine, expire_on_commit=False)
+    factory = sessionmaker(engine, expire_on_commit=False)
+    event.listen(factory, "after_begin", _defer_sync)
+    return factory
 
 
 def alembic_config(engine: Engine):
