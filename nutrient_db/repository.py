@@ -8,15 +8,20 @@
 
 When several releases hold the same food (SR28 and an FDC download), the one loaded last
 wins. A label without a row in food_label falls back to core.food_classes.DEFAULT_FOODS.
+
+resolve() and version() answer from a cache while the tables they read are unchanged: an
+import (by this process or another) adds a release row with a new loaded_at, and a label change
+stamps its row's updated_at, so one small query per call tells whether the cache still holds.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from core.errors import InvalidInput, NotFound
@@ -44,34 +49,71 @@ MAX_SEARCH_LIMIT = 100
 SessionFactory = Callable[[], AbstractContextManager[Session]]
 
 
+# What changes whenever a release is loaded or replaced, or a label is set.
+_GENERATION = select(
+    select(func.count(NutrientRelease.id)).scalar_subquery(),
+    select(func.max(NutrientRelease.loaded_at)).scalar_subquery(),
+    select(func.count()).select_from(FoodLabel).scalar_subquery(),
+    select(func.max(FoodLabel.updated_at)).scalar_subquery(),
+)
+
+
 class FoodRepository:
     def __init__(self, session_factory: SessionFactory) -> None:
         self._session_factory = session_factory
+        self._lock = threading.Lock()
+        self._generation: tuple | None = None
+        self._version: str | None = None
+        self._resolved: dict[tuple, FoodRecord | None] = {}
 
     # ---- lookups used by the pipeline -------------------------------------------------
 
+    def _current(self, s: Session) -> tuple:
+        """The tables' generation; empties the cache when it moved. Read before the rows it
+        covers, so a row read after an import is never kept under the generation before it."""
+        generation = tuple(s.execute(_GENERATION).one())
+        with self._lock:
+            if generation != self._generation:
+                self._generation, self._version, self._resolved = generation, None, {}
+        return generation
+
+    def _keep(self, generation: tuple, key: tuple, record: FoodRecord | None) -> None:
+        with self._lock:
+            if generation == self._generation:
+                self._resolved[key] = record
+
     def resolve(self, label: str | None, ndb_number: str | None = None, fdc_id: int | None = None) -> FoodRecord | None:
         """The food for an item: by fdc_id, else ndb_number, else the label map; None if none."""
+        key = (label, ndb_number, fdc_id)
         with self._session_factory() as s:
-            food = None
-            if fdc_id is not None:
-                food = self._newest(s, Food.fdc_id == int(fdc_id))
-            if food is None and ndb_number:
-                try:
-                    food = self._newest(s, Food.ndb_number == normalise_ndb(ndb_number))
-                except ValueError:
-                    log.warning("ignoring malformed ndb_number %r", ndb_number)
-            if food is None and label:
-                target = self._label_target(s, label)
-                if target is not None:
-                    ndb, fdc = target
-                    if fdc is not None:
-                        food = self._newest(s, Food.fdc_id == fdc)
-                    if food is None and ndb is not None:
-                        food = self._newest(s, Food.ndb_number == ndb)
-            if food is None:
-                return None
-            return self._record(s, food)
+            generation = self._current(s)
+            with self._lock:
+                if key in self._resolved:
+                    return self._resolved[key]
+            record = self._resolve(s, label, ndb_number, fdc_id)
+        self._keep(generation, key, record)
+        return record
+
+    def _resolve(self, s: Session, label: str | None, ndb_number: str | None, fdc_id: int | None) -> FoodRecord | None:
+        food = None
+        if fdc_id is not None:
+            food = self._newest(s, Food.fdc_id == int(fdc_id))
+        if food is None and ndb_number:
+            try:
+                food = self._newest(s, Food.ndb_number == normalise_ndb(ndb_number))
+            except ValueError:
+                log.warning("ignoring malformed ndb_number %r", ndb_number)
+        if food is None and label:
+            target = self._label_target(s, label)
+            if target is not None:
+                ndb, fdc = target
+                if fdc is not None:
+                    food = self._newest(s, Food.fdc_id == fdc)
+                if food is None and ndb is not None:
+                    food = self._newest(s, Food.ndb_number == ndb)
+        if food is None:
+            return None
+        return self._record(s, food)
 
     def resolve_text(self, text: str) -> FoodRecord | None:
         """The food a participant's free text names: the best match of the food search (as
@@ -87,8 +129,16 @@ class FoodRepository:
 
     def version(self) -> str:
         with self._session_factory() as s:
+            generation = self._current(s)
+            with self._lock:
+                if self._version is not None:
+                    return self._version
             versions = s.execute(select(NutrientRelease.version).order_by(NutrientRelease.id)).scalars().all()
-        return "; ".join(versions) if versions else "no nutrient release loaded"
+        version = "; ".join(versions) if versions else "no nutrient release loaded"
+        with self._lock:
+            if generation == self._generation:
+                self._version = version
+        return version
 
     # ---- researcher-facing reads ------------------------------------------------------
 

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import pytest
+from sqlalchemy import update
 
 from core.errors import InvalidInput, NotFound
 from core.food_classes import DEFAULT_FOODS, FOOD_CLASSES
 from nutrient_db.density import US_CUP_ML
+from nutrient_db.models import NutrientRelease, utcnow
+from nutrient_db.repository import FoodRepository
 
 
 def test_every_segmenter_class_resolves(bundle_repo):
@@ -107,6 +110,30 @@ def test_label_map_edit(bundle_repo):
     with pytest.raises(NotFound, match="not mapped"):
         bundle_repo.label("never_set")
     assert bundle_repo.label("egg")["ndb_number"] == "01129"
+
+
+def test_cached_lookups_follow_changes_made_by_another_process(bundle_repo):
+    # Another process on the same database: a repository of its own, with its own cache.
+    other = FoodRepository(bundle_repo._session_factory)
+    assert bundle_repo.resolve("rice", None, None).ndb_number == "20045"  # now cached
+    try:
+        other.set_label("rice", "20044")
+        assert bundle_repo.resolve("rice", None, None).ndb_number == "20044"
+    finally:
+        other.set_label("rice", "20045")
+    assert bundle_repo.resolve("rice", None, None).ndb_number == "20045"
+    # An import replaces a release's row, with a new loaded_at (nutrient_db.loading.begin_release).
+    version = bundle_repo.version()
+    with bundle_repo._session_factory() as s:
+        s.execute(update(NutrientRelease).values(version=NutrientRelease.version + " (again)", loaded_at=utcnow()))
+        s.commit()
+    try:
+        assert bundle_repo.version() == version + " (again)"
+    finally:
+        with bundle_repo._session_factory() as s:
+            s.execute(update(NutrientRelease).values(version=version, loaded_at=utcnow()))
+            s.commit()
+    assert bundle_repo.version() == version
 
 
 def test_free_text_resolves_to_the_foods_first_search_hit(bundle_repo):
