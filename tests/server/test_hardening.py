@@ -14,16 +14,17 @@ from datetime import UTC, datetime, timedelta
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import func, select, update
+from sqlalchemy import event, func, select, update
 
 from core.errors import Conflict, InvalidInput
 from server.app import create_app
 from server.auth import Principal, create_token
 from server.db.models import ApiToken, Capture, Result
-from server.ingest import ingest_capture, json_depth
+from server.ingest import CaptureUpload, ingest_capture, json_depth, submit_capture
 from server.processing import Processor
 from server.settings import Settings
 from tests.server.test_captures import _png_header_only, assert_error, capture_for, n_captures, post
+from tests.server.test_storage import waits_for_disk
 
 
 @pytest.fixture
@@ -200,6 +201,61 @@ def test_a_killed_workers_capture_is_taken_by_another_and_stored_once(api, ids):
     # The first worker wakes up and finishes: it lost its lease, so its result is dropped.
     assert slow._run(pk, run, None, None) == "done"
     assert _results(api, pk) == 1
+
+
+# ---------------------------------------------------------------------- durable before answered
+
+
+DML = {"INSERT", "UPDATE", "DELETE"}
+
+
+def _submit_here(api, ids, cap):
+    """POST /v1/captures's work in this thread, inline as the embedded default runs it; returns
+    the answer and, for each commit of this thread in order, (whether it waited for the disk,
+    whether it wrote a row: a commit that writes nothing puts nothing on disk)."""
+    state = api.app.state
+    principal = Principal(token_id="t", role="device", study_id=ids["study"], device_id=ids["device"])
+    upload = CaptureUpload(json.dumps(cap.metadata), _parts(cap))
+    commits, wrote, me = [], [False], threading.get_ident()
+
+    def on_execute(conn, cursor, statement, parameters, context, executemany):
+        if threading.get_ident() == me and cursor.rowcount > 0 and statement.split(None, 1)[0].upper() in DML:
+            wrote[0] = True
+
+    def on_commit(conn):
+        if threading.get_ident() == me:  # not the maintenance loop's commits
+            commits.append((waits_for_disk(conn), wrote[0]))
+            wrote[0] = False
+
+    event.listen(state.engine, "after_cursor_execute", on_execute)
+    event.listen(state.engine, "commit", on_commit)
+    try:
+        answer = submit_capture(
+            state.session_factory, state.blobs, state.processor, principal, upload, state.settings.limits, True
+        )
+    finally:
+        event.remove(state.engine, "commit", on_commit)
+        event.remove(state.engine, "after_cursor_execute", on_execute)
+    return answer, [c for c in commits if c[1]]
+
+
+def test_an_inline_capture_is_answered_after_a_commit_that_waits_for_the_disk(api, ids):
+    answer, writes = _submit_here(api, ids, capture_for(ids, seed=340))
+    assert answer.status == 201 and answer.body["status"] == "done"
+    # The capture with its claim, not waiting; then its result with the answer, waiting for
+    # both (a commit that waits makes every earlier one durable).
+    assert [waited for waited, _ in writes] == [False, True]
+    with api.app.state.session_factory() as s:
+        assert s.get(Capture, answer.capture_pk).first_response_json == answer.body
+
+
+def test_a_202_to_a_retry_waits_for_the_disk_first(api, ids):
+    cap = capture_for(ids, seed=341)
+    pk = _store_queued(api, ids, seed=341)
+    _die_mid_run(api, pk, lease_left_s=60)  # a live run holds it (e.g. the first post, still running)
+    answer, writes = _submit_here(api, ids, cap)
+    assert answer.status == 202 and answer.replayed and answer.body["status"] == "processing"
+    assert writes and writes[-1] == (True, True)
 
 
 # ---------------------------------------------------------------------------- 4. identities

@@ -12,7 +12,7 @@ from PIL import Image, PngImagePlugin
 
 from core.errors import BlobCorrupt
 from server.blobs import LocalBlobStore, sha256_hex, strip_metadata
-from server.db.session import alembic_config, make_engine, migrate
+from server.db.session import DEFER_SYNC, alembic_config, make_engine, make_session_factory, migrate
 from tests.server.conftest import database_url
 
 CAPTURE_TABLES = {"api_tokens", "captures", "capture_blobs", "results", "result_items", "bowls"}
@@ -82,3 +82,34 @@ def test_sqlite_is_wal_with_full_sync(tmp_path):
         assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # 2 = FULL
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
     engine.dispose()
+
+
+def waits_for_disk(conn) -> bool:
+    """Whether a commit on this connection, now, waits until the disk has it."""
+    if conn.dialect.name == "sqlite":
+        return conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # 2 = FULL
+    return conn.exec_driver_sql("SHOW synchronous_commit").scalar() == "on"
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_only_a_deferred_session_commits_without_waiting_for_the_disk(backend, tmp_path):
+    with database_url(backend, tmp_path) as url:
+        engine = make_engine(url)
+        factory = make_session_factory(engine)
+        with factory() as s:
+            s.execute(sa.text("CREATE TABLE t (n INTEGER)"))
+            s.commit()
+        for _ in range(2):  # the pooled connection the deferred session lowered is reused
+            with factory(info={DEFER_SYNC: True}) as s:
+                s.execute(sa.text("INSERT INTO t VALUES (1)"))
+                assert not waits_for_disk(s.connection())
+                s.commit()
+            with factory() as s:
+                s.execute(sa.text("INSERT INTO t VALUES (2)"))
+                assert waits_for_disk(s.connection())
+                s.commit()
+            with factory(info={DEFER_SYNC: True}) as s:
+                assert not waits_for_disk(s.connection())
+            with engine.connect() as conn:  # outside any session, too
+                assert waits_for_disk(conn)
+        engine.dispose()
