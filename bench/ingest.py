@@ -5,8 +5,8 @@
 The server runs as its own process (uvicorn, embedded default: SQLite + blobs in a fresh
 temporary data dir), so client and server do not share a GIL. Captures are generated first
 (not timed); then each POST is timed from the first byte sent to the last byte received.
-Prints p50/p99 latency, captures/s and the per-stage timings the server returns
-(result.timings_ms), with the machine and the settings.
+Prints p50/p99 latency, the part of it outside the stages the server times, captures/s and the
+per-stage timings the server returns (result.timings_ms), with the machine and the settings.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         gen_s = time.perf_counter() - t0
         mean_kb = statistics.mean(sum(len(f[1]) for f in c.files.values()) for c in captures) / 1024
 
-        latencies, stages, statuses = [], {}, {}
+        latencies, outside, stages, statuses = [], [], {}, {}
 
         def send(http: httpx.Client, capture):
             start = time.perf_counter()
@@ -125,8 +125,11 @@ def main(argv: list[str] | None = None) -> int:
                     body = r.json()
                     key = f"{r.status_code} {body.get('status') or (body.get('error') or {}).get('code')}"
                     statuses[key] = statuses.get(key, 0) + 1
-                    for stage, ms in ((body.get("result") or {}).get("timings_ms") or {}).items():
+                    timings = (body.get("result") or {}).get("timings_ms") or {}
+                    for stage, ms in timings.items():
                         stages.setdefault(stage, []).append(ms)
+                    if timings:
+                        outside.append(seconds * 1000.0 - sum(timings.values()))
             wall = time.perf_counter() - wall0
     finally:
         proc.terminate()
@@ -144,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"latency:   p50 {percentile(latencies, 50):.0f} ms, p99 {percentile(latencies, 99):.0f} ms, "
         f"max {max(latencies):.0f} ms"
+    )
+    print(
+        f"outside the stages: p50 {percentile(outside, 50):.1f} ms, p99 {percentile(outside, 99):.1f} ms "
+        "(latency minus the sum of result.timings_ms: HTTP, commits, the answer)"
     )
     print(f"throughput: {args.n / wall:.2f} captures/s ({wall:.1f} s wall)")
     print("server stage timings (ms, from result.timings_ms):")
