@@ -36,7 +36,7 @@ from datetime import UTC, datetime, timedelta
 import cv2
 import numpy as np
 from sqlalchemy import and_, func, or_, select, true, update
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session, lazyload, sessionmaker
 
 from core.errors import Conflict, FoodvolError, InvalidInput, NotFound
 from core.metadata import CaptureMetadata
@@ -333,7 +333,8 @@ class Processor:
             session.rollback()
             log.warning("capture %s: run %s lost its lease before storing; its result is dropped", capture_pk, run)
             return None
-        return session.get(Capture, capture_pk, populate_existing=True)
+        # The store reads none of the capture's blob rows: loaded only if something asks.
+        return session.get(Capture, capture_pk, populate_existing=True, options=[lazyload(Capture.blobs)])
 
     def reclaim(self) -> int:
         """Put every capture whose lease ended back in the queue (at start-up and
