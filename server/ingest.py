@@ -27,7 +27,7 @@ from datetime import UTC, datetime
 
 import numpy as np
 from pydantic import ValidationError
-from sqlalchemy import select
+from sqlalchemy import event, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -296,11 +296,12 @@ def submit_capture(
     answered: list[dict] = []
 
     def first_answer(session: Session, capture: Capture) -> None:
-        # In the run's last transaction: the answer is durable with the result it reports.
+        # In the run's last transaction: the answer is durable with the result it reports, and
+        # is the answer only once that transaction has committed.
         if capture.first_response_json is None:
             body = _body(capture)
             capture.first_response_json, capture.first_response_status = body, 201
-            answered.append(body)
+            event.listen(session, "after_commit", lambda _: answered.append(body), once=True)
 
     with processor.slot():
         # An inline run's capture commits with its claim, not waiting for the disk: the run's
@@ -327,7 +328,7 @@ def submit_capture(
         except Conflict:
             pass  # a live run holds it (e.g. the first post while its retry arrives): its state so far
     if answered:
-        return Answer(201, answered[0], outcome.capture_pk, outcome.replayed)
+        return Answer(201, answered[-1], outcome.capture_pk, outcome.replayed)
     with session_factory() as session:
         capture = session.get(Capture, outcome.capture_pk)
         if outcome.replayed and capture.first_response_json is not None:

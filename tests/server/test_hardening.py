@@ -249,6 +249,28 @@ def test_an_inline_capture_is_answered_after_a_commit_that_waits_for_the_disk(ap
         assert s.get(Capture, answer.capture_pk).first_response_json == answer.body
 
 
+def test_the_answer_is_what_its_commit_stored(api, ids):
+    # The commit of the result with its answer fails: the run then stores a failure, and the
+    # answer is that, not the result that never committed.
+    factory, me, commits = api.app.state.session_factory, threading.get_ident(), []
+
+    def fail_the_second(session):
+        if threading.get_ident() == me:
+            commits.append(session)
+            if len(commits) == 2:  # the first is the ingest's
+                raise OSError("No space left on device")
+
+    event.listen(factory, "before_commit", fail_the_second)
+    try:
+        answer, _ = _submit_here(api, ids, capture_for(ids, seed=342))
+    finally:
+        event.remove(factory, "before_commit", fail_the_second)
+    assert answer.status == 201 and answer.body["status"] == "failed", answer.body
+    with factory() as s:
+        stored = s.get(Capture, answer.capture_pk)
+        assert stored.status == "failed" and stored.first_response_json == answer.body
+
+
 def test_a_202_to_a_retry_waits_for_the_disk_first(api, ids):
     cap = capture_for(ids, seed=341)
     pk = _store_queued(api, ids, seed=341)
