@@ -3,7 +3,8 @@
     BlobStore       the interface: put(bytes) -> sha256, get(sha256) -> verified bytes, and
                     listing/deleting for the orphan sweep (server/blob_gc.py)
     LocalBlobStore  the default: <root>/ab/cd/<sha256>; writes go to a temporary file, are
-                    fsynced and renamed into place, so a blob is whole or absent
+                    fsynced and renamed into place (its directory fsynced too), so a blob is
+                    whole or absent, and on disk once put returns
     S3BlobStore     an S3-compatible bucket (server/s3blobs.py)
 
 `put_many` writes several blobs side by side: each is still fsynced before it counts, but the
@@ -97,6 +98,14 @@ def verified(sha256: str, data: bytes, where: str) -> bytes:
     return data
 
 
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 class LocalBlobStore(BlobStore):
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
@@ -112,6 +121,7 @@ class LocalBlobStore(BlobStore):
         if target.exists() and target.stat().st_size == len(data):
             os.utime(target)  # in use again: not an orphan for the sweep (server/blob_gc.py)
             return digest
+        new_dirs = [d for d in (target.parent.parent, target.parent) if not d.is_dir()]
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-")
         try:
@@ -124,6 +134,10 @@ class LocalBlobStore(BlobStore):
             if os.path.exists(tmp):
                 os.unlink(tmp)
             raise
+        # A rename (and a new directory) is on disk only once its directory is: without this a
+        # power cut could lose a blob whose row has committed.
+        for d in [target.parent] + [n.parent for n in reversed(new_dirs)]:
+            _fsync_dir(d)
         return digest
 
     def get(self, sha256: str) -> bytes:

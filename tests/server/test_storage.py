@@ -41,6 +41,36 @@ def test_put_many_stores_each_blob_and_keeps_the_order(tmp_path):
     assert store.put_many([]) == []
 
 
+def test_put_fsyncs_the_blob_and_every_directory_entry_it_made(tmp_path, monkeypatch):
+    import os
+
+    synced = []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    store = LocalBlobStore(tmp_path)
+    sha = store.put(b"a new blob")
+    leaf = store.path(sha).parent
+    # the file's data, its name in its directory, and the two new directories' names
+    assert synced[1:] == [str(leaf), str(leaf.parent), str(tmp_path)]
+    synced.clear()
+    store.put(b"a new blob")  # already stored: nothing written, nothing synced
+    assert synced == []
+    # a blob whose top directory exists already: only the new leaf's name is synced there
+    data = next(
+        b"%d" % i
+        for i in range(10_000)
+        if sha256_hex(b"%d" % i)[:2] == sha[:2] and sha256_hex(b"%d" % i)[2:4] != sha[2:4]
+    )
+    new_leaf = store.path(sha256_hex(data)).parent
+    store.put(data)
+    assert synced[1:] == [str(new_leaf), str(new_leaf.parent)]
+
+
 def test_png_text_and_exif_chunks_are_removed():
     rgb = np.random.default_rng(0).integers(0, 255, (20, 30, 3)).astype(np.uint8)
     info = PngImagePlugin.PngInfo()
