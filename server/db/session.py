@@ -59,6 +59,16 @@ def _defer_sync(session: Session, transaction, connection) -> None:
         connection.exec_driver_sql("SET LOCAL synchronous_commit = off")
 
 
+def _discard_after_failed_commit(context) -> None:
+    """A COMMIT that fails (a deferred constraint, a full disk) can leave the driver's
+    connection inside its transaction (pysqlite does), and the pool would hand that transaction
+    to the next session, with SQLite's write lock. The connection is discarded instead. Errors
+    outside a statement (commit, rollback) are the ones without one."""
+    if context.statement is None and context.connection is not None:
+        context.is_disconnect = True
+        context.invalidate_pool_on_disconnect = False
+
+
 def make_engine(url: str) -> Engine:
     """Create the engine for a SQLAlchemy URL (sqlite:///path or postgresql+psycopg://...)."""
     if url.startswith("sqlite"):
@@ -68,10 +78,12 @@ def make_engine(url: str) -> Engine:
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)
         event.listen(engine, "checkout", _restore_full_sync)
-        return engine
-    if url.startswith("postgresql://"):
-        url = "postgresql+psycopg://" + url[len("postgresql://") :]
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    else:
+        if url.startswith("postgresql://"):
+            url = "postgresql+psycopg://" + url[len("postgresql://") :]
+        engine = create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    event.listen(engine, "handle_error", _discard_after_failed_commit)
+    return engine
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

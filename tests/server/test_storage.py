@@ -143,3 +143,32 @@ def test_only_a_deferred_session_commits_without_waiting_for_the_disk(backend, t
             with engine.connect() as conn:  # outside any session, too
                 assert waits_for_disk(conn)
         engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_a_failed_commit_does_not_hand_its_transaction_to_the_next_session(backend, tmp_path):
+    with database_url(backend, tmp_path) as url:
+        engine = make_engine(url)
+        factory = make_session_factory(engine)
+        with factory() as s:
+            s.execute(sa.text("CREATE TABLE parent (id INTEGER PRIMARY KEY)"))
+            s.execute(
+                sa.text(
+                    "CREATE TABLE child (id INTEGER PRIMARY KEY, "
+                    "parent_id INTEGER REFERENCES parent (id) DEFERRABLE INITIALLY DEFERRED)"
+                )
+            )
+            s.execute(sa.text("CREATE TABLE other (id INTEGER PRIMARY KEY)"))
+            s.commit()
+        with factory() as s:
+            s.execute(sa.text("INSERT INTO other VALUES (1)"))
+            s.execute(sa.text("INSERT INTO child VALUES (1, 99)"))  # fails only at COMMIT
+            with pytest.raises(sa.exc.IntegrityError):
+                s.commit()
+        with factory() as s:  # the pool's next connection sees nothing of it, and can write
+            assert s.execute(sa.text("SELECT count(*) FROM other")).scalar() == 0
+            s.execute(sa.text("INSERT INTO other VALUES (2)"))
+            s.commit()
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("SELECT id FROM other").scalars().all() == [2]
+        engine.dispose()
