@@ -76,6 +76,8 @@ BACKGROUND_NAMES = frozenset({"__background__", "background", "N/A", ""})
 DEFAULT_SCORE_THRESHOLD = 0.5  # for a model whose metadata recommends none
 # Objects with fewer mask pixels at rgb resolution are dropped (FOODVOL_MIN_AREA_PX).
 DEFAULT_MIN_AREA_PX = 200
+# The edge re-cut's seeds: below this probability a pixel is sure background to it
+SEED_FLOOR = 0.1
 
 
 @dataclass(frozen=True)
@@ -370,7 +372,7 @@ class OnnxSegmenter:
             prob = masks[i]
             resized = prob.shape != (h, w)
             if resized:  # a model that gives masks on a coarser grid (the shipped one) or at its fixed size
-                prob = upsample_probabilities(prob, (h, w))
+                prob = upsample_probabilities(prob, (h, w), floor=min(self.mask_threshold, SEED_FLOOR))
             mask = prob >= self.mask_threshold
             area = int(np.count_nonzero(mask))
             if area < max(self.min_area_px, 1):
@@ -449,15 +451,53 @@ class OnnxSegmenter:
 _LOGIT_CLIP = 1e-7  # float32 sigmoid reaches exactly 0 or 1 beyond about +-16.6
 
 
-def upsample_probabilities(prob: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def upsample_probabilities(prob: np.ndarray, size: tuple[int, int], floor: float = 0.0) -> np.ndarray:
     """(h, w) float32 mask probabilities -> (H, W), interpolated bilinearly as logits: what a
     graph that upsamples its mask logits before the sigmoid (torchvision's, FoodSeg v4) gives,
     so a model that leaves the resize to the caller gets the same masks. Interpolating the
     probabilities instead widens every edge's soft band, which moves the 0.1 and 0.95 levels
-    the edge re-cut is seeded from."""
+    the edge re-cut is seeded from.
+
+    floor : probabilities below it may come out as 0. On a grid that divides the image, only
+    the cells near those of at least half the floor are resized (bilinear weights depend on
+    the output pixel's offset within its cell, so a window aligned to cells gives the same
+    values); every other output pixel mixes logits below the floor's and stays below it."""
+    h, w = prob.shape
+    sy, sx = size[0] // h, size[1] // w
+    if floor <= 0.0 or (sy * h, sx * w) != tuple(size):
+        return _sigmoid_resized(prob, size)
+    near = prob >= 0.5 * floor
+    out = np.zeros(size, np.float32)
+    if not near.any():
+        return out
+    rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
+    pad = 2  # cells; the window's outermost output cells (clamped at its edge) are dropped
+    r0, r1 = max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad)
+    c0, c1 = max(0, cols[0] - pad), min(w, cols[-1] + 1 + pad)
+    up = _sigmoid_resized(
+        prob[r0:r1, c0:c1], ((r1 - r0) * sy, (c1 - c0) * sx), crop=(r0 > 0, r1 < h, c0 > 0, c1 < w), cell=(sy, sx)
+    )
+    y0, x0 = (r0 + (r0 > 0)) * sy, (c0 + (c0 > 0)) * sx
+    out[y0 : y0 + up.shape[0], x0 : x0 + up.shape[1]] = up
+    return out
+
+
+def _sigmoid_resized(
+    prob: np.ndarray,
+    size: tuple[int, int],
+    crop: tuple[bool, bool, bool, bool] = (False,) * 4,
+    cell: tuple[int, int] = (1, 1),
+) -> np.ndarray:
+    """The sigmoid of the bilinearly resized logits of (h, w) probabilities, without the output
+    cells (cell = (rows, cols) pixels) along the edges that `crop` (top, bottom, left, right) says
+    were cut from a larger grid."""
     p = np.clip(prob.astype(np.float32), _LOGIT_CLIP, 1.0 - _LOGIT_CLIP)
     logit = np.log(p / (1.0 - p))
     up = cv2.resize(logit, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+    top, bottom, left, right = crop
+    up = np.ascontiguousarray(
+        up[top * cell[0] : size[0] - bottom * cell[0], left * cell[1] : size[1] - right * cell[1]]
+    )
     return 1.0 / (1.0 + cv2.exp(-up))
 
 
@@ -479,14 +519,14 @@ def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: 
     background to learn the two colour models from.
     """
     h, w = prob.shape
-    ys, xs = np.nonzero(prob >= 0.1)
+    ys, xs = np.nonzero(prob >= SEED_FLOOR)
     if len(ys) == 0:
         return None
     y0, y1 = max(0, ys.min() - margin_px), min(h, ys.max() + margin_px + 1)
     x0, x1 = max(0, xs.min() - margin_px), min(w, xs.max() + margin_px + 1)
     p = prob[y0:y1, x0:x1]
     seeds = np.full(p.shape, cv2.GC_BGD, np.uint8)
-    seeds[p >= 0.1] = cv2.GC_PR_BGD
+    seeds[p >= SEED_FLOOR] = cv2.GC_PR_BGD
     seeds[p >= 0.5] = cv2.GC_PR_FGD
     seeds[p >= 0.95] = cv2.GC_FGD
     if not (seeds == cv2.GC_FGD).any() or not (seeds == cv2.GC_BGD).any():

@@ -444,3 +444,22 @@ def test_masks_from_a_coarser_grid_are_upsampled_as_logits():
     got = upsample_probabilities(torch.sigmoid(logits)[0, 0].numpy(), (96, 128))
     assert got.shape == (96, 128) and got.dtype == np.float32
     np.testing.assert_allclose(got, graph, atol=1e-3)  # float32 probabilities near 0 and 1 hold their logits coarsely
+
+
+@pytest.mark.parametrize("centre", [(14.0, 10.0), (1.0, 1.0), (30.0, 22.0)])
+def test_upsampling_near_the_object_only_is_exact_where_it_matters(centre):
+    """With a floor, only the cells around the object are resized: the same float32 values
+    wherever the full resize reaches the floor, below it everywhere else (also for an object
+    on the grid's edge), and the full resize on a grid that does not divide the image."""
+    from server.pipeline.segment import upsample_probabilities
+
+    yy, xx = np.mgrid[0:24, 0:32]
+    logit = 6.0 - 1.2 * np.hypot(xx - centre[0], yy - centre[1])
+    prob = (1.0 / (1.0 + np.exp(-logit))).astype(np.float32)
+    full = upsample_probabilities(prob, (96, 128))
+    near = upsample_probabilities(prob, (96, 128), floor=0.1)
+    kept = full >= 0.1
+    assert kept.any() and np.array_equal(near[kept], full[kept])
+    assert (near[~kept] < 0.1).all()
+    assert not upsample_probabilities(np.zeros_like(prob), (96, 128), floor=0.1).any()
+    assert np.array_equal(upsample_probabilities(prob, (97, 128), floor=0.1), upsample_probabilities(prob, (97, 128)))
