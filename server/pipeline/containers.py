@@ -158,9 +158,17 @@ def regularise_outline(mask: np.ndarray, min_ellipse_iou: float = 0.9) -> np.nda
     mask = np.asarray(mask, dtype=bool)
     if np.count_nonzero(mask) < 5:
         return mask.copy()
-    opened = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(opened if opened.any() else mask.astype(np.uint8))
-    mask = lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) if n > 1 else mask
+    # The opening and the components on the mask's box with room for the 5x5 kernel: the same
+    # pixels as on the whole image (a box edge inside the image borders on zeros), at a fraction of the cost
+    ys, xs = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    y0, y1 = max(0, ys[0] - 3), min(mask.shape[0], ys[-1] + 4)
+    x0, x1 = max(0, xs[0] - 3), min(mask.shape[1], xs[-1] + 4)
+    box = mask[y0:y1, x0:x1].astype(np.uint8)
+    opened = cv2.morphologyEx(box, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(opened if opened.any() else box)
+    if n > 1:
+        mask = np.zeros_like(mask)
+        mask[y0:y1, x0:x1] = lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     hull_pts = hull_points(mask)
     hull = np.zeros(mask.shape, np.uint8)
     cv2.fillConvexPoly(hull, hull_pts, 1)
