@@ -300,6 +300,8 @@ class OnnxSegmenter:
     def _postprocess_scored(
         self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()
     ) -> ScoredSegmentation:
+        # the dish rims depend on the image only: found on a pool thread meanwhile
+        rims = pool().submit(find_ellipses, rgb) if self.rim_ellipses else None
         candidates = self._candidates(*raw, size=rgb.shape[:2])
         hint_labels = {hint.label for hint in hints if hint.label}
         groups = self._group(candidates)
@@ -310,8 +312,8 @@ class OnnxSegmenter:
         refs = [d for d in chosen if d.label in self.reference_classes]
         if self.reference_outline:
             refs = [dataclasses.replace(d, mask=m, box=mask_box(m)) for d in refs for m in [regularise_outline(d.mask)]]
-        if self.rim_ellipses:
-            refs = fill_missing_references(refs, find_ellipses(rgb), [d.mask for d in items], rgb.shape[:2])
+        if rims is not None:
+            refs = fill_missing_references(refs, rims.result(), [d.mask for d in items], rgb.shape[:2])
         refs = tuple(refs)
         return ScoredSegmentation(
             Segmentation(items=tuple(items), references=refs, model_version=self.model_version), scores
