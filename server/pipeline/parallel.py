@@ -1,7 +1,7 @@
 """One thread pool for the parts of a capture that can run side by side.
 
 OpenCV releases the GIL, so independent OpenCV work of one capture (the GrabCut re-cuts of its
-items, the compression of its stored pictures) uses the second core of an otherwise idle
+items, the search for dish rims, the compression of its stored pictures) uses the second core of an otherwise idle
 machine. Results do not depend on the order the threads run in: each task reads shared inputs
 and returns its own output. Stages that are mostly NumPy gain nothing this way (they take turns
 at the GIL), and on a machine busy with other captures the threads just take turns too.
