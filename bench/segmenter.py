@@ -27,6 +27,7 @@ points, split into what the masks and what the class labels cause, overall and p
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import sys
@@ -114,7 +115,7 @@ def item_records(cap, seg: OnnxSegmenter) -> tuple[list[dict], Segmentation]:
     from scipy.optimize import linear_sum_assignment
 
     from models.evaluate import mask_iou_matrix
-    from server.pipeline.run import measure_scene
+    from server.pipeline.run import measure_scene, run_pipeline
 
     inputs = cap.to_inputs()
     items = cap.truth["items"]
@@ -133,6 +134,10 @@ def item_records(cap, seg: OnnxSegmenter) -> tuple[list[dict], Segmentation]:
     true_ml = np.array([v.volume_ml for v in measure_scene(inputs, gt, gt_labels, refs).items])
     seg_ml = np.array([v.volume_ml for v in measure_scene(inputs, masks, [d.label for d in out.items], seg_refs).items])
     relabelled_ml = np.array([v.volume_ml for v in measure_scene(inputs, masks, relabelled, seg_refs).items])
+    # The server's own path: the segmenter inside run_pipeline, where the stages that keep off
+    # the food start from its reach while the edge re-cuts run (its items are out.items, in order).
+    served = run_pipeline(dataclasses.replace(inputs, masks=None, items=()), segmenter=seg)
+    served_ml = np.array([v.volume_ml for v in served.items], dtype=float)
     records = []
     for g, label in enumerate(gt_labels):
         p = paired.get(g)
@@ -149,6 +154,7 @@ def item_records(cap, seg: OnnxSegmenter) -> tuple[list[dict], Segmentation]:
                 "err_true": rel(true_ml[g]),
                 "err_seg": rel(seg_ml[p]) if p is not None else float("nan"),
                 "err_seg_true_label": rel(relabelled_ml[p]) if p is not None else float("nan"),
+                "err_served": rel(served_ml[p]) if p is not None and p < len(served_ml) else float("nan"),
             }
         )
     return records, out
@@ -162,6 +168,7 @@ def volume_gap(records: list[dict]) -> dict:
     mape = lambda key, rs: 100 * float(np.mean([r[key] for r in rs])) if rs else float("nan")  # noqa: E731
     true, seg, relabel = mape("err_true", both), mape("err_seg", both), mape("err_seg_true_label", both)
     return {
+        "served": mape("err_served", [r for r in both if np.isfinite(r.get("err_served", np.nan))]),
         "n": len(both),
         "n_missed": len(measurable) - len(both),
         "true": true,
@@ -234,6 +241,7 @@ def accuracy(
         f"gap {v['gap']:+.1f} points (masks {v['mask_part']:+.1f}, class labels {v['label_part']:+.1f}); "
         f"{v['n_missed']} measurable items missed; segmenter counting misses as 100 %: {v['seg_misses_100']:.1f} %"
     )
+    print(f"  the same items through the server's path (run_pipeline with the segmenter): MAPE {v['served']:.1f} %")
     print(
         f"  {'food':<16} {'n':>3} {'IoU':>5} {'area':>5} {'acc':>5} {'MAPE true':>9} {'MAPE seg':>8} {'gap':>6} "
         f"{'masks':>6} {'labels':>6}  confused with"

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,3 +44,25 @@ class ScoredSegmentation:
 
     segmentation: Segmentation
     item_class_scores: tuple[dict[str, float], ...]
+
+
+@dataclass
+class PendingSegmentation:
+    """A segmentation whose food masks are still being re-cut on the pool's threads.
+
+    references : the plates and bowls, final
+    reach : (H, W) bool, every pixel a food item's final mask can cover (the re-cut keeps an
+        item inside its model probability's seed floor), so what only needs to stay off the
+        food can go on before the re-cuts end
+    finish : waits for the re-cuts, on the caller's thread, and returns the segmentation
+    """
+
+    references: tuple[Detection, ...]
+    reach: np.ndarray
+    finish: Callable[[], ScoredSegmentation]
+    _done: ScoredSegmentation | None = field(default=None, repr=False)
+
+    def result(self) -> ScoredSegmentation:
+        if self._done is None:
+            self._done = self.finish()
+        return self._done

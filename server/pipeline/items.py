@@ -14,6 +14,7 @@ masks.png numbers every item.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -91,6 +92,50 @@ class FoundItems:
         return out
 
 
+@dataclass
+class PendingItems:
+    """The segment stage while its food masks' edge re-cuts may still run: the plates and bowls
+    are final, and `reach` holds every pixel a food item's final mask can cover, so what only
+    has to stay off the food (the depth's conditioning, the support plane, the plate's rim) can
+    go on meanwhile. `result()` waits for the items.
+
+    references : (H, W) bool masks of the plates and bowls; reach : (H, W) bool
+    """
+
+    references: tuple[np.ndarray, ...]
+    reach: np.ndarray
+    finish: Callable[[], FoundItems]
+    _done: FoundItems | None = None
+
+    @classmethod
+    def done(cls, found: FoundItems, shape: tuple[int, int]) -> PendingItems:
+        """Items already final: their masks are the reach."""
+        reach = np.zeros(shape, bool)
+        for item in found.items:
+            reach |= item.mask
+        return cls(references=found.references, reach=reach, finish=lambda: found, _done=found)
+
+    def result(self) -> FoundItems:
+        if self._done is None:
+            self._done = self.finish()
+        return self._done
+
+
+def start_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> PendingItems:
+    """The segment stage, returned as soon as the segmenter's re-cuts are under way (a segmenter
+    with `segment_started`, no named items); otherwise find_items, whole."""
+    unnamed = not any(h.label or h.ndb_number or h.fdc_id is not None or h.point or h.box for h in inputs.items)
+    if inputs.masks is None and unnamed and hasattr(segmenter, "segment_started"):
+        pending = segmenter.segment_started(inputs.rgb, inputs.items)
+        version = getattr(segmenter, "model_version", None)
+        return PendingItems(
+            references=tuple(d.mask for d in pending.references),
+            reach=pending.reach,
+            finish=lambda: _found(pending.result().segmentation, version),
+        )
+    return PendingItems.done(find_items(inputs, segmenter), inputs.rgb.shape[:2])
+
+
 def find_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> FoundItems:
     """The segment stage. ModelError when the capture has no masks and no segmenter is loaded."""
     if inputs.masks is not None:
@@ -108,15 +153,17 @@ def find_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> FoundItems
         )
     if any(h.label or h.ndb_number or h.fdc_id is not None or h.point or h.box for h in inputs.items):
         return _named(inputs, segmenter)
-    seg = segmenter.segment(inputs.rgb, inputs.items)
+    return _found(segmenter.segment(inputs.rgb, inputs.items), getattr(segmenter, "model_version", None))
+
+
+def _found(seg: Segmentation, model_version: str | None) -> FoundItems:
+    """The segmenter's instances as the capture's items, in its order."""
     items = tuple(
         Item(d.mask, k, d.label, float(d.score), tuple(float(b) for b in d.box), ItemHint(label=d.label))
         for k, d in enumerate(seg.items, start=1)
     )
     return FoundItems(
-        items=items,
-        references=tuple(d.mask for d in seg.references),
-        model_version=seg.model_version or getattr(segmenter, "model_version", None),
+        items=items, references=tuple(d.mask for d in seg.references), model_version=seg.model_version or model_version
     )
 
 

@@ -1,11 +1,15 @@
 """run_pipeline(): one capture, from decoded inputs to a measured result, stage by stage.
 
-    segment     items.find_items           supplied masks, or the ONNX segmenter
+    segment     items.start_items          supplied masks, or the ONNX segmenter: the plates and
+                                           bowls, and where food can lie (its reach), while the
+                                           food masks' edge re-cuts run on the pool's threads
     depth       depth.depth_source         the depth part, or depth from the stereo pair
-    footprint   footprint.item_footprints  the items at depth resolution
-    condition   depth.condition_depth      confidence, outliers off the items, smoothing
-    support     support.fit_support        the plane the food stands on
+    footprint   footprint.item_footprints  the reach at depth resolution
+    condition   depth.condition_depth      confidence, outliers off the reach, smoothing
+    support     support.fit_support        the plane the food stands on, fitted off the reach
     scale       plate_rim.plate_scale      the depth scale checked against the plate's diameter
+    refine      PendingItems.result        the items, once their re-cuts end
+    footprint   footprint.item_footprints  the items at depth resolution
     (a bowl capture instead: bowl_capture.bowl_volumes, the food from the bowl's fill level)
     per item:
       heights      heights.height_field      heights above the reference surface
@@ -49,7 +53,7 @@ from server.pipeline.footprint import FootprintParams, Footprints, item_footprin
 from server.pipeline.heights import HeightParams, height_field
 from server.pipeline.inputs import CaptureInputs
 from server.pipeline.integral import IntegralParams, integrate
-from server.pipeline.items import FoundItems, Item, Segmenter, find_items
+from server.pipeline.items import FoundItems, Item, PendingItems, Segmenter, start_items
 from server.pipeline.layout import at_position, item_positions_mm
 from server.pipeline.nutrition import FoodResolver, item_result
 from server.pipeline.plate_rim import DepthScale, ScaleParams, plate_scale, with_known_scale
@@ -114,12 +118,16 @@ def run_pipeline(
     """
     limit_numeric_threads()
     timer = _Timer()
-    with timer("segment"):
-        found = found if found is not None else find_items(inputs, segmenter)
-    masks = [item.mask for item in found.items]
-    with timer("depth"):
-        depth = depth_source(inputs, params.stereo, masks)
     rgb_i = inputs.rgb_intrinsics
+    with timer("segment"):
+        pending = (
+            start_items(inputs, segmenter) if found is None else PendingItems.done(found, (rgb_i.height, rgb_i.width))
+        )
+    if inputs.reference.type == "bowl" or inputs.depth_m is None:
+        # the bowl's fill, and a stereo pair matched at the items' outlines, read the items' masks
+        found = _items(pending, timer)
+    with timer("depth"):
+        depth = depth_source(inputs, params.stereo, None if found is None else [item.mask for item in found.items])
     quality_warnings: list[str] = []
     bowl, levels, positions = None, (), None
     if inputs.reference.type == "bowl":
@@ -144,11 +152,14 @@ def run_pipeline(
         scale, depth_used = DepthScale(), None
     else:
         di = depth.intrinsics
+        # Until the segmenter's edge re-cuts end, the support plane and the plate's scale, which
+        # only keep off the food, work from where food can lie (the reach): it holds every
+        # item's final mask.
         with timer("footprint"):
-            fp = item_footprints(masks, di, rgb_i, params.footprint)
+            reach = item_footprints([pending.reach] if pending.reach.any() else [], di, rgb_i, params.footprint)
         with timer("condition"):
             cond = condition_depth(
-                depth.depth_m, depth.confidence, relief=fp.relief, step_m=depth.step_m, params=params.depth
+                depth.depth_m, depth.confidence, relief=reach.relief, step_m=depth.step_m, params=params.depth
             )
         if cond.valid.sum() == 0:
             raise DegenerateGeometry(
@@ -156,11 +167,11 @@ def run_pipeline(
                 "retake the capture with the depth sensor active"
             )
         with timer("support"):
-            plate_fractions = _plate_fractions(found, fp, di, rgb_i)
+            plate_fractions = _plate_fractions(pending.references, di, rgb_i)
             support = fit_support(
                 cond,
                 di,
-                fp,
+                reach.covered,
                 gravity=inputs.gravity,
                 step_m=depth.step_m,
                 plate_fractions=plate_fractions,
@@ -169,8 +180,7 @@ def run_pipeline(
         with timer("scale"):
             scale = DepthScale(relative_sd=params.scale.default_relative_sd)
             if inputs.reference.type == "plate":
-                food_mask = np.logical_or.reduce(masks) if masks else np.zeros((rgb_i.height, rgb_i.width), bool)
-                plate_mask = found.references[0] if found.references else None
+                plate_mask = pending.references[0] if pending.references else None
                 scale = plate_scale(
                     inputs.rgb,
                     rgb_i,
@@ -178,12 +188,30 @@ def run_pipeline(
                     cond,
                     support,
                     inputs.reference.diameter_mm,
-                    food_mask,
+                    pending.reach,
                     plate_mask,
                     params.scale,
                 )
             if depth.stereo is not None:
                 scale = with_known_scale(scale, params.stereo.scale_relative_sd)
+        found = _items(pending, timer)
+        masks = [item.mask for item in found.items]
+        with timer("footprint"):
+            fp = item_footprints(masks, di, rgb_i, params.footprint)
+        if not np.array_equal(fp.covered, reach.covered):
+            # The items' own edges for the support measured around them; the plane and the
+            # plate's scale stay the reach's.
+            with timer("support"):
+                support = fit_support(
+                    cond,
+                    di,
+                    fp.covered,
+                    gravity=inputs.gravity,
+                    step_m=depth.step_m,
+                    plate_fractions=plate_fractions,
+                    params=params.support,
+                    plane=support.plane,
+                )
         volumes = []
         for k, item in enumerate(found.items):
             with timer("items"):
@@ -327,11 +355,17 @@ def _item_rng(item: Item) -> np.random.Generator:
     return np.random.default_rng(zlib.crc32(np.packbits(item.mask).tobytes()))
 
 
-def _plate_fractions(found: FoundItems, fp: Footprints, di: Intrinsics, rgb_i: Intrinsics) -> np.ndarray | None:
+def _items(pending: PendingItems, timer: _Timer) -> FoundItems:
+    """The segment stage's items: the wait for the edge re-cuts still running is `refine`."""
+    with timer("refine"):
+        return pending.result()
+
+
+def _plate_fractions(references: tuple[np.ndarray, ...], di: Intrinsics, rgb_i: Intrinsics) -> np.ndarray | None:
     """(h, w) the plates' and bowls' area fractions of each depth pixel, or None."""
-    if not found.references:
+    if not references:
         return None
-    return np.maximum.reduce([area_fractions(m, di, rgb_i) for m in found.references])
+    return np.maximum.reduce([area_fractions(m, di, rgb_i) for m in references])
 
 
 def _stability(fp: Footprints, cond: ConditionedDepth, support: Support, volumes: list[ItemVolume]) -> float:

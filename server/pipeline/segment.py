@@ -63,7 +63,7 @@ import numpy as np
 from core.errors import InvalidInput, ModelError
 from core.food_classes import REFERENCE_CLASSES
 from server.pipeline.containers import fill_missing_references, find_ellipses, regularise_outline
-from server.pipeline.detections import Detection, ScoredSegmentation, Segmentation
+from server.pipeline.detections import Detection, PendingSegmentation, ScoredSegmentation, Segmentation
 from server.pipeline.inputs import ItemHint
 from server.pipeline.masks import mask_box
 from server.pipeline.parallel import pool
@@ -286,38 +286,62 @@ class OnnxSegmenter:
 
     def segment_scored(self, rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()) -> ScoredSegmentation:
         """`segment`, plus each food item's class scores (see ScoredSegmentation)."""
+        return self.segment_started(rgb, hints).result()
+
+    def segment_started(self, rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()) -> PendingSegmentation:
+        """`segment_scored`, returned once the plates and bowls and the region the food can
+        cover are known; the food masks' edge re-cuts go on on the pool's threads (OpenCV's
+        GrabCut releases the GIL) until `result()` is asked for."""
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise InvalidInput(f"segmenter input must be an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
-        return self._postprocess_scored(self._run(rgb), rgb, hints)
+        return self._postprocess_started(self._run(rgb), rgb, hints)
 
     def _postprocess(
         self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()
     ) -> Segmentation:
-        """Steps 1-6 of the module docstring on the raw outputs of `_run` for `rgb` (H, W, 3) uint8."""
-        return self._postprocess_scored(raw, rgb, hints).segmentation
+        """Steps 1-7 of the module docstring on the raw outputs of `_run` for `rgb` (H, W, 3) uint8."""
+        return self._postprocess_started(raw, rgb, hints).result().segmentation
 
     def _postprocess_scored(
         self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()
     ) -> ScoredSegmentation:
+        return self._postprocess_started(raw, rgb, hints).result()
+
+    def _postprocess_started(
+        self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()
+    ) -> PendingSegmentation:
         # the dish rims depend on the image only: found on a pool thread meanwhile
         rims = pool().submit(find_ellipses, rgb) if self.rim_ellipses else None
         candidates = self._candidates(*raw, size=rgb.shape[:2])
         hint_labels = {hint.label for hint in hints if hint.label}
         groups = self._group(candidates)
-        chosen = self._refined(rgb, groups, [self._resolve(group, hint_labels) for group in groups])
-        food = [(d, g) for d, g in zip(chosen, groups) if d.label not in self.reference_classes]
-        kept, items = exclusive_masks_indexed([(d, g[0].prob) for d, g in food], self.min_area_px)
-        scores = tuple(_group_scores(food[k][1]) for k in kept)
+        chosen = [self._resolve(group, hint_labels) for group in groups]
+        cuts = self._start_refine(rgb, groups, chosen)
+        food = [k for k, d in enumerate(chosen) if d.label not in self.reference_classes]
         refs = [d for d in chosen if d.label in self.reference_classes]
         if self.reference_outline:
             refs = [dataclasses.replace(d, mask=m, box=mask_box(m)) for d in refs for m in [regularise_outline(d.mask)]]
         if rims is not None:
-            refs = fill_missing_references(refs, rims.result(), [d.mask for d in items], rgb.shape[:2])
+            # Which rims hold food is asked of the model's own food masks: the re-cuts move their
+            # edges by a few pixels, far less than the containment the rule asks for.
+            _, coarse = exclusive_masks_indexed([(chosen[k], groups[k][0].prob) for k in food], self.min_area_px)
+            refs = fill_missing_references(refs, rims.result(), [d.mask for d in coarse], rgb.shape[:2])
         refs = tuple(refs)
-        return ScoredSegmentation(
-            Segmentation(items=tuple(items), references=refs, model_version=self.model_version), scores
-        )
+        reach = np.zeros(rgb.shape[:2], bool)
+        for k in food:
+            reach |= groups[k][0].prob >= SEED_FLOOR if k in cuts else chosen[k].mask
+
+        def finish() -> ScoredSegmentation:
+            refined = self._refined(groups, chosen, cuts)
+            pairs = [(refined[k], groups[k]) for k in food]
+            kept, items = exclusive_masks_indexed([(d, g[0].prob) for d, g in pairs], self.min_area_px)
+            scores = tuple(_group_scores(pairs[k][1]) for k in kept)
+            return ScoredSegmentation(
+                Segmentation(items=tuple(items), references=refs, model_version=self.model_version), scores
+            )
+
+        return PendingSegmentation(references=refs, reach=reach, finish=finish)
 
     def _run(self, rgb: np.ndarray) -> tuple[np.ndarray, ...]:
         h, w = rgb.shape[:2]
@@ -409,16 +433,22 @@ class OnnxSegmenter:
                     groups.append([cand])
         return groups
 
-    def _refined(self, rgb: np.ndarray, groups: list[list[_Candidate]], chosen: list[Detection]) -> list[Detection]:
-        """Step 5: the food masks re-cut along the image's colours, side by side on the cores
-        (OpenCV's GrabCut releases the GIL)."""
-        todo = [k for k, d in enumerate(chosen) if d.label not in self.reference_classes]
-        if not self.refine_iterations or not todo:
-            return chosen
-        leads = [groups[k][0] for k in todo]
-        cuts = pool().map(lambda lead: refine_edges(rgb, lead.prob, self.refine_iterations), leads)
+    def _start_refine(self, rgb: np.ndarray, groups: list[list[_Candidate]], chosen: list[Detection]) -> dict:
+        """Step 5 begun: each food mask's re-cut along the image's colours, submitted to the pool
+        (side by side on the cores: OpenCV's GrabCut releases the GIL). {k: future}."""
+        if not self.refine_iterations:
+            return {}
+        return {
+            k: pool().submit(refine_edges, rgb, groups[k][0].prob, self.refine_iterations)
+            for k, d in enumerate(chosen)
+            if d.label not in self.reference_classes
+        }
+
+    def _refined(self, groups: list[list[_Candidate]], chosen: list[Detection], cuts: dict) -> list[Detection]:
+        """Step 5 ended: the detections with the re-cut masks that kept a plausible area."""
         out = list(chosen)
-        for k, lead, refined in zip(todo, leads, cuts):
+        for k, cut in cuts.items():
+            refined, lead = cut.result(), groups[k][0]
             if refined is not None and 0.5 * lead.area <= np.count_nonzero(refined) <= 1.5 * lead.area:
                 out[k] = dataclasses.replace(chosen[k], mask=refined, box=mask_box(refined))
         return out

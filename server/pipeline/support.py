@@ -30,7 +30,6 @@ from core.camera import Intrinsics
 from core.errors import DegenerateGeometry
 from core.robust import MAD_TO_SIGMA, mad_sigma
 from server.pipeline.depth import ConditionedDepth
-from server.pipeline.footprint import Footprints
 
 MIN_SUPPORT_POINTS = 30
 # RANSAC candidates are scored on at most this many points (a random subset).
@@ -355,23 +354,25 @@ def clipped_sd(resid_m: np.ndarray, start_m: float, rounds: int = 6) -> float:
 def fit_support(
     cond: ConditionedDepth,
     depth: Intrinsics,
-    footprints: Footprints,
+    covered: np.ndarray,
     *,
     gravity: tuple[float, float, float] | None,
     step_m: float,
     plate_fractions: np.ndarray | None = None,
     params: SupportParams = SupportParams(),
+    plane: Plane | None = None,
 ) -> Support:
     """The support stage.
 
-    cond : the conditioned depth; depth : its intrinsics; footprints : the items at depth
-    resolution; plate_fractions : (h, w) area fractions of the plate (or bowl) masks found, or
-    None. Raises DegenerateGeometry when no plane fits.
+    cond : the conditioned depth; depth : its intrinsics; covered : (h, w) bool, the depth
+    pixels food may touch (the support starts gap_px beyond them); plate_fractions : (h, w) area fractions of the plate (or bowl) masks found, or
+    None; plane : the plane when it is fitted already (on support that kept further off the
+    food): only the support's masks and residuals are computed for `covered`.
+    Raises DegenerateGeometry when no plane fits.
     """
     rays = depth.rays()
     points = rays * cond.depth_m[..., None]
     points_s = rays * cond.smooth_m[..., None]
-    covered = footprints.covered
     gap = ndimage.binary_dilation(covered, iterations=params.gap_px) if covered.any() else covered
     support = cond.valid & ~gap
     fit_on = support
@@ -381,15 +382,15 @@ def fit_support(
             fit_on = on_plate
     floor = max(params.step_floor * step_m, params.min_threshold_m)
     thr = max(params.inlier_sigmas * cond.noise_sigma_m, floor)
-    rng = np.random.default_rng(params.seed)
-    plane = fit_plane(
-        points_s[fit_on],
-        gravity=gravity,
-        threshold_m=thr,
-        rng=rng,
-        iterations=params.ransac_iterations,
-        max_angle_deg=params.max_tilt_deg,
-    )
+    if plane is None:
+        plane = fit_plane(
+            points_s[fit_on],
+            gravity=gravity,
+            threshold_m=thr,
+            rng=np.random.default_rng(params.seed),
+            iterations=params.ransac_iterations,
+            max_angle_deg=params.max_tilt_deg,
+        )
     resid = plane.height(points)
     fin = support & np.isfinite(resid)
     # The plate's spread is learned where the plane was fitted (the plate, when its mask is

@@ -93,6 +93,7 @@ def test_supplied_masks_are_measured_and_priced():
         "condition",
         "support",
         "scale",
+        "refine",
         "items",
         "layout",
         "nutrition",
@@ -130,3 +131,33 @@ def test_no_masks_and_no_segmenter_is_a_model_error():
     _, inputs = _inputs(False)
     with pytest.raises(ModelError, match="FOODVOL_MODEL_PATH"):
         run_pipeline(inputs)
+
+
+def test_the_segmenters_path_measures_what_its_masks_measure():
+    # The support plane and the plate's scale are found from where food can lie while the
+    # segmenter's edge re-cuts run; the items then measure what they measure on the same masks
+    # given directly (the plane moves by far less than a depth step).
+    import dataclasses
+    from pathlib import Path
+
+    from client_sim.generate import make_capture
+    from server.pipeline.run import measure_scene
+    from server.pipeline.segment import OnnxSegmenter
+
+    seg = OnnxSegmenter(Path(__file__).resolve().parents[2] / "models" / "foodseg.onnx")
+    rng = np.random.default_rng(3)
+    measured = 0
+    for _ in range(3):
+        cap = make_capture(rng, profile="typical", foods=["rice", "chicken_breast"])
+        inputs = dataclasses.replace(cap.to_inputs(), masks=None, items=())
+        out = run_pipeline(inputs, segmenter=seg)
+        assert "refine" in out.timings_ms
+        found = seg.segment(inputs.rgb)
+        direct = measure_scene(
+            inputs, [d.mask for d in found.items], [d.label for d in found.items], [d.mask for d in found.references]
+        )
+        for a, b in zip(out.items, direct.items):
+            if a.volume_ml is not None and b.volume_ml:
+                assert a.volume_ml == pytest.approx(b.volume_ml, rel=0.01)
+                measured += 1
+    assert measured >= 4

@@ -381,6 +381,37 @@ def test_segment_refines_food_but_not_references_and_can_be_turned_off(tmp_path)
         OnnxSegmenter(path, refine_iterations=-1)
 
 
+def test_segment_started_gives_the_references_and_a_reach_that_holds_every_final_mask(tmp_path):
+    import cv2
+
+    food = [disc(45, 60, 14) > 0.5, disc(100, 55, 16) > 0.5]
+    plate = (disc(75, 60, 58) > 0.5) & ~(food[0] | food[1])
+    rgb = np.full((H, W, 3), 90, np.uint8)
+    rgb[plate] = (235, 235, 230)
+    rgb[food[0]], rgb[food[1]] = (60, 150, 60), (180, 120, 40)
+
+    def blur(m):
+        wide = cv2.dilate(m.astype(np.uint8), np.ones((7, 7), np.uint8))
+        return cv2.GaussianBlur(wide.astype(np.float32), (0, 0), 2)
+
+    dets = [
+        (cls("broccoli"), 0.9, blur(food[0])),
+        (cls("brownie"), 0.85, blur(food[1])),
+        (cls("plate"), 0.8, blur(plate)),
+    ]
+    seg = OnnxSegmenter(constant_model(tmp_path / "s.onnx", dets), score_threshold=0.5, min_area_px=0)
+    pending = seg.segment_started(rgb)
+    whole = seg.segment_scored(rgb)
+    assert [d.mask.sum() for d in pending.references] == [d.mask.sum() for d in whole.segmentation.references]
+    done = pending.result()
+    assert pending.result() is done  # the re-cuts are waited for once
+    assert len(done.segmentation.items) == 2
+    for a, b in zip(done.segmentation.items, whole.segmentation.items):
+        assert np.array_equal(a.mask, b.mask)
+        assert not (a.mask & ~pending.reach).any()  # the re-cut stayed inside the reach
+    assert pending.reach.sum() > sum(d.mask.sum() for d in done.segmentation.items)  # and the reach is wider
+
+
 def test_settings_refine_iterations_reach_the_servers_segmenter(monkeypatch):
     from server.app import _load_segmenter
     from server.settings import Settings
