@@ -330,7 +330,11 @@ class OnnxSegmenter:
         refs = tuple(refs)
         reach = np.zeros(rgb.shape[:2], bool)
         for k in food:
-            reach |= groups[k][0].prob >= SEED_FLOOR if k in cuts else chosen[k].mask
+            # a re-cut that fails or changes the area too much keeps the model's mask, which a
+            # mask_threshold below the seed floor makes wider than the floor
+            reach |= chosen[k].mask
+            if k in cuts:
+                reach |= groups[k][0].prob >= SEED_FLOOR
 
         def finish() -> ScoredSegmentation:
             refined = self._refined(groups, chosen, cuts)

@@ -494,3 +494,25 @@ def test_upsampling_near_the_object_only_is_exact_where_it_matters(centre):
     assert (near[~kept] < 0.1).all()
     assert not upsample_probabilities(np.zeros_like(prob), (96, 128), floor=0.1).any()
     assert np.array_equal(upsample_probabilities(prob, (97, 128), floor=0.1), upsample_probabilities(prob, (97, 128)))
+
+
+def test_the_reach_holds_a_mask_kept_unrefined_below_the_seed_floor(tmp_path, monkeypatch):
+    """With mask_threshold under SEED_FLOOR, a food whose re-cut is dropped keeps a mask wider
+    than the seed floor: the reach still holds it."""
+    import cv2
+
+    import server.pipeline.segment as segment
+
+    rgb = np.full((H, W, 3), 90, np.uint8)
+    soft = cv2.GaussianBlur(disc(60, 60, 20), (0, 0), 4)
+    seg = OnnxSegmenter(
+        constant_model(tmp_path / "s.onnx", [(cls("rice"), 0.9, soft)]),
+        score_threshold=0.5,
+        mask_threshold=0.02,
+        min_area_px=0,
+    )
+    monkeypatch.setattr(segment, "refine_edges", lambda *a, **k: None)
+    pending = seg.segment_started(rgb)
+    (item,) = pending.result().segmentation.items
+    assert (item.mask & (soft < segment.SEED_FLOOR)).any()  # the case: wider than the floor
+    assert not (item.mask & ~pending.reach).any()
