@@ -46,6 +46,9 @@ from nutrient_db.search import search_food_ids
 log = logging.getLogger(__name__)
 
 MAX_SEARCH_LIMIT = 100
+# resolve()'s cache is keyed by what captures name (any fdc_id, any label): a bound keeps it
+# from growing without end between imports.
+MAX_CACHED_LOOKUPS = 4096
 SessionFactory = Callable[[], AbstractContextManager[Session]]
 
 
@@ -79,7 +82,7 @@ class FoodRepository:
 
     def _keep(self, generation: tuple, key: tuple, record: FoodRecord | None) -> None:
         with self._lock:
-            if generation == self._generation:
+            if generation == self._generation and len(self._resolved) < MAX_CACHED_LOOKUPS:
                 self._resolved[key] = record
 
     def resolve(self, label: str | None, ndb_number: str | None = None, fdc_id: int | None = None) -> FoodRecord | None:

@@ -136,6 +136,17 @@ def test_cached_lookups_follow_changes_made_by_another_process(bundle_repo):
     assert bundle_repo.version() == version
 
 
+def test_the_lookup_cache_is_bounded(bundle_repo, monkeypatch):
+    import nutrient_db.repository as repository
+
+    monkeypatch.setattr(repository, "MAX_CACHED_LOOKUPS", 3)
+    repo = FoodRepository(bundle_repo._session_factory)
+    for fdc_id in range(10**9, 10**9 + 10):  # foods no release holds, as a client may name
+        assert repo.resolve(None, None, fdc_id) is None
+    assert len(repo._resolved) == 3
+    assert repo.resolve("rice", None, None).ndb_number == "20045"  # still answered, uncached
+
+
 def test_free_text_resolves_to_the_foods_first_search_hit(bundle_repo):
     # A participant's words: the food GET /v1/foods ranks first for them.
     food = bundle_repo.resolve_text("rice white long-grain cooked")
