@@ -120,6 +120,7 @@ class LocalBlobStore(BlobStore):
         target = self.path(digest)
         if target.exists() and target.stat().st_size == len(data):
             os.utime(target)  # in use again: not an orphan for the sweep (server/blob_gc.py)
+            _fsync_dir(target.parent)  # the put that wrote it may not have synced its name yet
             return digest
         new_dirs = [d for d in (target.parent.parent, target.parent) if not d.is_dir()]
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -58,8 +58,9 @@ def test_put_fsyncs_the_blob_and_every_directory_entry_it_made(tmp_path, monkeyp
     # the file's data, its name in its directory, and the two new directories' names
     assert synced[1:] == [str(leaf), str(leaf.parent), str(tmp_path)]
     synced.clear()
-    store.put(b"a new blob")  # already stored: nothing written, nothing synced
-    assert synced == []
+    store.put(b"a new blob")  # already stored: nothing written, its name synced again (it may be another put's)
+    assert synced == [str(leaf)]
+    synced.clear()
     # a blob whose top directory exists already: only the new leaf's name is synced there
     data = next(
         b"%d" % i
