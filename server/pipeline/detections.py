@@ -55,11 +55,13 @@ class PendingSegmentation:
         item inside its model probability's seed floor), so what only needs to stay off the
         food can go on before the re-cuts end
     finish : waits for the re-cuts, on the caller's thread, and returns the segmentation
+    cancel : drops the re-cuts not started yet (the capture failed before it needed them)
     """
 
     references: tuple[Detection, ...]
     reach: np.ndarray
     finish: Callable[[], ScoredSegmentation]
+    cancel: Callable[[], None] = lambda: None
     _done: ScoredSegmentation | None = field(default=None, repr=False)
 
     def result(self) -> ScoredSegmentation:

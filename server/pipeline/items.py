@@ -97,7 +97,8 @@ class PendingItems:
     """The segment stage while its food masks' edge re-cuts may still run: the plates and bowls
     are final, and `reach` holds every pixel a food item's final mask can cover, so what only
     has to stay off the food (the depth's conditioning, the support plane, the plate's rim) can
-    go on meanwhile. `result()` waits for the items.
+    go on meanwhile. `result()` waits for the items; `cancel()` drops the re-cuts not started
+    yet, when the capture fails before it needs them.
 
     references : (H, W) bool masks of the plates and bowls; reach : (H, W) bool
     """
@@ -105,6 +106,7 @@ class PendingItems:
     references: tuple[np.ndarray, ...]
     reach: np.ndarray
     finish: Callable[[], FoundItems]
+    cancel: Callable[[], None] = lambda: None
     _done: FoundItems | None = None
 
     @classmethod
@@ -132,6 +134,7 @@ def start_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> PendingIt
             references=tuple(d.mask for d in pending.references),
             reach=pending.reach,
             finish=lambda: _found(pending.result().segmentation, version),
+            cancel=pending.cancel,
         )
     return PendingItems.done(find_items(inputs, segmenter), inputs.rgb.shape[:2])
 

@@ -123,140 +123,146 @@ def run_pipeline(
         pending = (
             start_items(inputs, segmenter) if found is None else PendingItems.done(found, (rgb_i.height, rgb_i.width))
         )
-    if inputs.reference.type == "bowl" or inputs.depth_m is None:
-        # the bowl's fill, and a stereo pair matched at the items' outlines, read the items' masks
-        found = _items(pending, timer)
-    with timer("depth"):
-        depth = depth_source(inputs, params.stereo, None if found is None else [item.mask for item in found.items])
-    quality_warnings: list[str] = []
-    bowl, levels, positions = None, (), None
-    if inputs.reference.type == "bowl":
-        with timer("bowl"):
-            # a stereo capture's depth is the triangulated map, not a depth part
-            seen = inputs
-            if depth is not None and inputs.depth_m is None:
-                seen = dataclasses.replace(
-                    inputs, depth_m=depth.depth_m, depth_intrinsics=depth.intrinsics, confidence=depth.confidence
+    try:
+        if inputs.reference.type == "bowl" or inputs.depth_m is None:
+            # the bowl's fill, and a stereo pair matched at the items' outlines, read the items' masks
+            found = _items(pending, timer)
+        with timer("depth"):
+            depth = depth_source(inputs, params.stereo, None if found is None else [item.mask for item in found.items])
+        quality_warnings: list[str] = []
+        bowl, levels, positions = None, (), None
+        if inputs.reference.type == "bowl":
+            with timer("bowl"):
+                # a stereo capture's depth is the triangulated map, not a depth part
+                seen = inputs
+                if depth is not None and inputs.depth_m is None:
+                    seen = dataclasses.replace(
+                        inputs, depth_m=depth.depth_m, depth_intrinsics=depth.intrinsics, confidence=depth.confidence
+                    )
+                outcome = bowl_volumes(seen, found, params.bowl)
+            volumes, bowl, levels = outcome.volumes, outcome.bowl, outcome.levels
+            reference = {"type": "bowl", "bowl_id": inputs.reference.bowl_id}
+            quality = Quality(
+                valid_depth_fraction=None if depth is None else round(float((depth.depth_m > 0).mean()), 4),
+                stability=None,
+                warnings=tuple(outcome.fill.warnings),
+            )
+            scale, depth_used = DepthScale(relative_sd=0.0), None if depth is None else depth.depth_m
+        elif depth is None:
+            volumes, reference, quality = _rgb_only(inputs, found)
+            scale, depth_used = DepthScale(), None
+        else:
+            di = depth.intrinsics
+            # Until the segmenter's edge re-cuts end, the support plane and the plate's scale, which
+            # only keep off the food, work from where food can lie (the reach): it holds every
+            # item's final mask.
+            with timer("footprint"):
+                reach = item_footprints([pending.reach] if pending.reach.any() else [], di, rgb_i, params.footprint)
+            with timer("condition"):
+                cond = condition_depth(
+                    depth.depth_m, depth.confidence, relief=reach.relief, step_m=depth.step_m, params=params.depth
                 )
-            outcome = bowl_volumes(seen, found, params.bowl)
-        volumes, bowl, levels = outcome.volumes, outcome.bowl, outcome.levels
-        reference = {"type": "bowl", "bowl_id": inputs.reference.bowl_id}
-        quality = Quality(
-            valid_depth_fraction=None if depth is None else round(float((depth.depth_m > 0).mean()), 4),
-            stability=None,
-            warnings=tuple(outcome.fill.warnings),
-        )
-        scale, depth_used = DepthScale(relative_sd=0.0), None if depth is None else depth.depth_m
-    elif depth is None:
-        volumes, reference, quality = _rgb_only(inputs, found)
-        scale, depth_used = DepthScale(), None
-    else:
-        di = depth.intrinsics
-        # Until the segmenter's edge re-cuts end, the support plane and the plate's scale, which
-        # only keep off the food, work from where food can lie (the reach): it holds every
-        # item's final mask.
-        with timer("footprint"):
-            reach = item_footprints([pending.reach] if pending.reach.any() else [], di, rgb_i, params.footprint)
-        with timer("condition"):
-            cond = condition_depth(
-                depth.depth_m, depth.confidence, relief=reach.relief, step_m=depth.step_m, params=params.depth
-            )
-        if cond.valid.sum() == 0:
-            raise DegenerateGeometry(
-                "the depth map has no valid pixel: every value is 0, negative or low-confidence; "
-                "retake the capture with the depth sensor active"
-            )
-        with timer("support"):
-            plate_fractions = _plate_fractions(pending.references, di, rgb_i)
-            support = fit_support(
-                cond,
-                di,
-                reach.covered,
-                gravity=inputs.gravity,
-                step_m=depth.step_m,
-                plate_fractions=plate_fractions,
-                params=params.support,
-            )
-        with timer("scale"):
-            scale = DepthScale(relative_sd=params.scale.default_relative_sd)
-            if inputs.reference.type == "plate":
-                plate_mask = pending.references[0] if pending.references else None
-                scale = plate_scale(
-                    inputs.rgb,
-                    rgb_i,
-                    di,
-                    cond,
-                    support,
-                    inputs.reference.diameter_mm,
-                    pending.reach,
-                    plate_mask,
-                    params.scale,
+            if cond.valid.sum() == 0:
+                raise DegenerateGeometry(
+                    "the depth map has no valid pixel: every value is 0, negative or low-confidence; "
+                    "retake the capture with the depth sensor active"
                 )
-            if depth.stereo is not None:
-                scale = with_known_scale(scale, params.stereo.scale_relative_sd)
-        found = _items(pending, timer)
-        masks = [item.mask for item in found.items]
-        with timer("footprint"):
-            fp = item_footprints(masks, di, rgb_i, params.footprint)
-        if not np.array_equal(fp.covered, reach.covered):
-            # The items' own edges for the support measured around them; the plane and the
-            # plate's scale stay the reach's.
             with timer("support"):
+                plate_fractions = _plate_fractions(pending.references, di, rgb_i)
                 support = fit_support(
                     cond,
                     di,
-                    fp.covered,
+                    reach.covered,
                     gravity=inputs.gravity,
                     step_m=depth.step_m,
                     plate_fractions=plate_fractions,
                     params=params.support,
-                    plane=support.plane,
                 )
-        volumes = []
-        for k, item in enumerate(found.items):
-            with timer("items"):
-                volumes.append(_measure_item(k, item, fp, cond, depth, support, scale, rgb_i, params))
-        reference = {"type": inputs.reference.type, "plane_rmse_mm": round(support.plane.rmse_m * 1000.0, 3)}
-        reference.update(scale.reference or {})
-        quality_warnings += scale.warnings
-        if cond.valid_fraction < 0.5:
-            quality_warnings.append(
-                f"only {cond.valid_fraction:.0%} of depth pixels are valid: move closer or improve lighting"
+            with timer("scale"):
+                scale = DepthScale(relative_sd=params.scale.default_relative_sd)
+                if inputs.reference.type == "plate":
+                    plate_mask = pending.references[0] if pending.references else None
+                    scale = plate_scale(
+                        inputs.rgb,
+                        rgb_i,
+                        di,
+                        cond,
+                        support,
+                        inputs.reference.diameter_mm,
+                        pending.reach,
+                        plate_mask,
+                        params.scale,
+                    )
+                if depth.stereo is not None:
+                    scale = with_known_scale(scale, params.stereo.scale_relative_sd)
+            found = _items(pending, timer)
+            masks = [item.mask for item in found.items]
+            with timer("footprint"):
+                fp = item_footprints(masks, di, rgb_i, params.footprint)
+            if not np.array_equal(fp.covered, reach.covered):
+                # The items' own edges for the support measured around them; the plane and the
+                # plate's scale stay the reach's.
+                with timer("support"):
+                    support = fit_support(
+                        cond,
+                        di,
+                        fp.covered,
+                        gravity=inputs.gravity,
+                        step_m=depth.step_m,
+                        plate_fractions=plate_fractions,
+                        params=params.support,
+                        plane=support.plane,
+                    )
+            volumes = []
+            for k, item in enumerate(found.items):
+                with timer("items"):
+                    volumes.append(_measure_item(k, item, fp, cond, depth, support, scale, rgb_i, params))
+            reference = {"type": inputs.reference.type, "plane_rmse_mm": round(support.plane.rmse_m * 1000.0, 3)}
+            reference.update(scale.reference or {})
+            quality_warnings += scale.warnings
+            if cond.valid_fraction < 0.5:
+                quality_warnings.append(
+                    f"only {cond.valid_fraction:.0%} of depth pixels are valid: move closer or improve lighting"
+                )
+            quality = Quality(
+                valid_depth_fraction=round(cond.valid_fraction, 4),
+                stability=round(_stability(fp, cond, support, volumes), 4),
+                warnings=tuple(quality_warnings),
+                **_stereo_quality(depth, cond, support),
             )
-        quality = Quality(
-            valid_depth_fraction=round(cond.valid_fraction, 4),
-            stability=round(_stability(fp, cond, support, volumes), 4),
-            warnings=tuple(quality_warnings),
-            **_stereo_quality(depth, cond, support),
-        )
-        depth_used = np.where(cond.valid, cond.depth_m * scale.factor, 0.0).astype(np.float32)
-        with timer("layout"):
-            positions = item_positions_mm(masks, fp, cond.valid, support.points_m, support.plane, rgb_i, scale.factor)
+            depth_used = np.where(cond.valid, cond.depth_m * scale.factor, 0.0).astype(np.float32)
+            with timer("layout"):
+                positions = item_positions_mm(
+                    masks, fp, cond.valid, support.points_m, support.plane, rgb_i, scale.factor
+                )
 
-    with timer("nutrition"):
-        results = tuple(item_result(item, vol, foods) for item, vol in zip(found.items, volumes))
-        if positions is not None:
-            results = tuple(at_position(r, p) for r, p in zip(results, positions))
-    with timer("artefacts"):
-        labels = found.label_image((rgb_i.height, rgb_i.width))
-        artefacts = Artefacts(
-            item_labels=labels,
-            reference_labels=found.reference_image((rgb_i.height, rgb_i.width)),
-            depth_used_m=depth_used,
-            overlay_levels=levels,
+        with timer("nutrition"):
+            results = tuple(item_result(item, vol, foods) for item, vol in zip(found.items, volumes))
+            if positions is not None:
+                results = tuple(at_position(r, p) for r, p in zip(results, positions))
+        with timer("artefacts"):
+            labels = found.label_image((rgb_i.height, rgb_i.width))
+            artefacts = Artefacts(
+                item_labels=labels,
+                reference_labels=found.reference_image((rgb_i.height, rgb_i.width)),
+                depth_used_m=depth_used,
+                overlay_levels=levels,
+            )
+        output = PipelineOutput(
+            items=results,
+            reference=reference,
+            quality=quality,
+            scale_relative_sd=scale.relative_sd if depth is not None else 0.0,
+            bowl=bowl,
+            model_version=found.model_version,
+            nutrient_db_version=foods.version() if foods is not None else None,
+            artefacts=artefacts,
+            timings_ms=timer.ms,
         )
-    output = PipelineOutput(
-        items=results,
-        reference=reference,
-        quality=quality,
-        scale_relative_sd=scale.relative_sd if depth is not None else 0.0,
-        bowl=bowl,
-        model_version=found.model_version,
-        nutrient_db_version=foods.version() if foods is not None else None,
-        artefacts=artefacts,
-        timings_ms=timer.ms,
-    )
-    return to_upload_frame(output, inputs)
+        return to_upload_frame(output, inputs)
+    except BaseException:
+        pending.cancel()  # the re-cuts not started yet would only keep the pool busy
+        raise
 
 
 def _measure_item(

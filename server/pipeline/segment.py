@@ -345,7 +345,11 @@ class OnnxSegmenter:
                 Segmentation(items=tuple(items), references=refs, model_version=self.model_version), scores
             )
 
-        return PendingSegmentation(references=refs, reach=reach, finish=finish)
+        def cancel() -> None:
+            for cut in cuts.values():
+                cut.cancel()
+
+        return PendingSegmentation(references=refs, reach=reach, finish=finish, cancel=cancel)
 
     def _run(self, rgb: np.ndarray) -> tuple[np.ndarray, ...]:
         h, w = rgb.shape[:2]

@@ -161,3 +161,32 @@ def test_the_segmenters_path_measures_what_its_masks_measure():
                 assert a.volume_ml == pytest.approx(b.volume_ml, rel=0.01)
                 measured += 1
     assert measured >= 4
+
+
+def test_a_capture_that_fails_before_its_items_drops_their_pending_re_cuts():
+    import dataclasses
+
+    from core.errors import DegenerateGeometry
+    from server.pipeline.detections import PendingSegmentation, ScoredSegmentation
+
+    cap, inputs = _inputs(False, items=[])  # no named items: the segmenter's own, started early
+    fixed = FixedSegmenter(cap.masks.astype(bool))
+    calls = []
+
+    class Started(FixedSegmenter):
+        def segment_started(self, rgb, hints):
+            seg = fixed.segment(rgb, hints)
+            return PendingSegmentation(
+                references=seg.references,
+                reach=seg.items[0].mask,
+                finish=lambda: calls.append("finish") or ScoredSegmentation(seg, ({},)),
+                cancel=lambda: calls.append("cancel"),
+            )
+
+    out = run_pipeline(inputs, segmenter=Started(fixed.mask))
+    assert calls == ["finish"] and out.items[0].volume_ml == pytest.approx(BOX_VOLUME_ML, rel=0.10)
+    calls.clear()
+    no_depth = dataclasses.replace(inputs, depth_m=np.zeros_like(inputs.depth_m))
+    with pytest.raises(DegenerateGeometry, match="no valid pixel"):
+        run_pipeline(no_depth, segmenter=Started(fixed.mask))
+    assert calls == ["cancel"]
