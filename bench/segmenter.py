@@ -114,6 +114,7 @@ def item_records(cap, seg: OnnxSegmenter) -> tuple[list[dict], Segmentation]:
     """
     from scipy.optimize import linear_sum_assignment
 
+    from core.errors import PipelineError
     from models.evaluate import mask_iou_matrix
     from server.pipeline.run import measure_scene, run_pipeline
 
@@ -136,8 +137,13 @@ def item_records(cap, seg: OnnxSegmenter) -> tuple[list[dict], Segmentation]:
     relabelled_ml = np.array([v.volume_ml for v in measure_scene(inputs, masks, relabelled, seg_refs).items])
     # The server's own path: the segmenter inside run_pipeline, where the stages that keep off
     # the food start from its reach while the edge re-cuts run (its items are out.items, in order).
-    served = run_pipeline(dataclasses.replace(inputs, masks=None, items=()), segmenter=seg)
-    served_ml = np.array([v.volume_ml for v in served.items], dtype=float)
+    try:
+        served = run_pipeline(dataclasses.replace(inputs, masks=None, items=()), segmenter=seg).items
+    except PipelineError:
+        served = ()
+    # paired by position only if it is the same segmentation (the same items, in order)
+    same = len(served) == len(out.items) and all(np.array_equal(a.box, b.box) for a, b in zip(served, out.items))
+    served_ml = np.array([v.volume_ml for v in served] if same else [np.nan] * len(out.items), dtype=float)
     records = []
     for g, label in enumerate(gt_labels):
         p = paired.get(g)
