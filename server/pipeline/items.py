@@ -55,11 +55,23 @@ class Item:
 
 @dataclass(frozen=True)
 class FoundItems:
-    """items : in mask_index order; references : (H, W) bool masks of the plates and bowls found."""
+    """items : in mask_index order; references : (H, W) bool masks of the plates and bowls found;
+    reference_labels : what each reference is ("plate", "bowl"), when a segmenter found them."""
 
     items: tuple[Item, ...]
     references: tuple[np.ndarray, ...] = ()
     model_version: str | None = None
+    reference_labels: tuple[str, ...] = ()
+
+    def in_bowl(self) -> bool:
+        """Whether a found bowl holds most of some item's pixels."""
+        bowls = [m for m, label in zip(self.references, self.reference_labels) if label == "bowl"]
+        return any(
+            np.count_nonzero(item.mask & bowl) > 0.5 * np.count_nonzero(item.mask)
+            for item in self.items
+            for bowl in bowls
+            if item.mask.any()
+        )
 
     @classmethod
     def from_masks(
@@ -166,7 +178,10 @@ def _found(seg: Segmentation, model_version: str | None) -> FoundItems:
         for k, d in enumerate(seg.items, start=1)
     )
     return FoundItems(
-        items=items, references=tuple(d.mask for d in seg.references), model_version=seg.model_version or model_version
+        items=items,
+        references=tuple(d.mask for d in seg.references),
+        model_version=seg.model_version or model_version,
+        reference_labels=tuple(d.label for d in seg.references),
     )
 
 
@@ -221,4 +236,5 @@ def _named(inputs: CaptureInputs, segmenter: Segmenter) -> FoundItems:
         items=tuple(items),
         references=tuple(d.mask for d in seg.references),
         model_version=seg.model_version or getattr(segmenter, "model_version", None),
+        reference_labels=tuple(d.label for d in seg.references),
     )

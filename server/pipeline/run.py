@@ -224,6 +224,12 @@ def run_pipeline(
                 quality_warnings.append(
                     f"only {cond.valid_fraction:.0%} of depth pixels are valid: move closer or improve lighting"
                 )
+            if found.in_bowl():
+                quality_warnings.append(
+                    "the food is in a bowl but the capture declares none, so its volume is measured as if it "
+                    "stood on a flat surface: register the bowl once (POST /v1/bowls) and send "
+                    'reference {"type": "bowl", "bowl_id": ...} with captures of it'
+                )
             quality = Quality(
                 valid_depth_fraction=round(cond.valid_fraction, 4),
                 stability=round(_stability(fp, cond, support, volumes), 4),

@@ -190,3 +190,18 @@ def test_a_capture_that_fails_before_its_items_drops_their_pending_re_cuts():
     with pytest.raises(DegenerateGeometry, match="no valid pixel"):
         run_pipeline(no_depth, segmenter=Started(fixed.mask))
     assert calls == ["cancel"]
+
+
+def test_food_in_a_bowl_the_capture_does_not_declare_is_warned_about():
+    cap, inputs = _inputs(False, items=[])
+
+    class InBowl(FixedSegmenter):
+        def segment(self, rgb, hints):
+            seg = super().segment(rgb, hints)
+            bowl = Detection(label="bowl", score=0.9, box=seg.items[0].box, mask=self.mask.copy())
+            return Segmentation(items=seg.items, references=(bowl,), model_version=seg.model_version)
+
+    warned = [w for w in run_pipeline(inputs, segmenter=InBowl(cap.masks.astype(bool))).quality.warnings if "bowl" in w]
+    assert len(warned) == 1 and "POST /v1/bowls" in warned[0]
+    plain = run_pipeline(inputs, segmenter=FixedSegmenter(cap.masks.astype(bool)))  # a plate: no such warning
+    assert not [w for w in plain.quality.warnings if "bowl" in w]
