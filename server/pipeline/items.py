@@ -138,8 +138,7 @@ class PendingItems:
 def start_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> PendingItems:
     """The segment stage, returned as soon as the segmenter's re-cuts are under way (a segmenter
     with `segment_started`, no named items); otherwise find_items, whole."""
-    unnamed = not any(h.label or h.ndb_number or h.fdc_id is not None or h.point or h.box for h in inputs.items)
-    if inputs.masks is None and unnamed and hasattr(segmenter, "segment_started"):
+    if inputs.masks is None and not _named_any(inputs) and hasattr(segmenter, "segment_started"):
         pending = segmenter.segment_started(inputs.rgb, inputs.items)
         version = getattr(segmenter, "model_version", None)
         return PendingItems(
@@ -166,9 +165,14 @@ def find_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> FoundItems
             "no segmenter is loaded, so a capture without 'masks' cannot be measured: supply a "
             "'masks' PNG, or install the ONNX model at FOODVOL_MODEL_PATH and restart"
         )
-    if any(h.label or h.ndb_number or h.fdc_id is not None or h.point or h.box for h in inputs.items):
+    if _named_any(inputs):
         return _named(inputs, segmenter)
     return _found(segmenter.segment(inputs.rgb, inputs.items), getattr(segmenter, "model_version", None))
+
+
+def _named_any(inputs: CaptureInputs) -> bool:
+    """Whether the participant named or pointed at any item (their words are then authoritative)."""
+    return any(h.label or h.ndb_number or h.fdc_id is not None or h.point or h.box for h in inputs.items)
 
 
 def _found(seg: Segmentation, model_version: str | None) -> FoundItems:
