@@ -65,6 +65,16 @@ def trial_capture(rig: StereoRig, tr: F.Trial, yaw: float, models: dict):
     )
 
 
+def table_yaw(seed: int) -> float:
+    """The tray's rotation about the vertical for a run seeded `seed` (the same for every trial)."""
+    return float(np.random.default_rng(seed).uniform(0, 2 * np.pi))
+
+
+def first_trials(seed: int, positions: int) -> tuple[list, float]:
+    """The Table 4 layout's first trial at each of `positions` positions per model, and the yaw."""
+    return [t for t in F.table4_layout(seed, positions, 1) if t.trial == 0], table_yaw(seed)
+
+
 def with_true_depth(cap, inp):
     """The trial's inputs with the simulator's exact depth in place of the stereo pair (the
     matcher's error taken out), on the rectified left camera."""
@@ -218,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     layout = F.table4_layout(args.seed, args.positions, args.trials, labels=labels)
     if args.first_trials:
         layout = [t for t in layout if t.trial < args.first_trials]
-    yaw = float(np.random.default_rng(args.seed).uniform(0, 2 * np.pi))
+    yaw = table_yaw(args.seed)
     rigs = {"foodcam": FOODCAM, "phone": PHONE}
     fills = tuple(args.fills.split(","))
     for name in args.rigs.split(","):

@@ -31,8 +31,7 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from bench.machine import describe
-from bench.stereo_accuracy import trial_capture, with_true_depth
-from client_sim import foodcam_models as F
+from bench.stereo_accuracy import first_trials, trial_capture, with_true_depth
 from client_sim.ir_camera import FOODCAM, PHONE
 from server.pipeline.depth import depth_source
 from server.pipeline.inputs import Reference
@@ -90,8 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         f"settings: seed={args.seed}, rig {rig.name}, trial 0 of each of {args.positions} positions per model, "
         "masks supplied, no labels; errors in % of the true volume; disparity errors in px (estimate - f B / z_true)"
     )
-    layout = [t for t in F.table4_layout(args.seed, args.positions, 1) if t.trial == 0]
-    yaw = float(np.random.default_rng(args.seed).uniform(0, 2 * np.pi))
+    layout, yaw = first_trials(args.seed, args.positions)
     models: dict = {}
     rows = defaultdict(list)
     for tr in tqdm(layout, file=sys.stderr, leave=False):

@@ -33,8 +33,7 @@ from tqdm import tqdm
 
 import server.pipeline.run as run_mod
 from bench.machine import describe
-from bench.stereo_accuracy import trial_capture, with_true_depth
-from client_sim import foodcam_models as F
+from bench.stereo_accuracy import first_trials, trial_capture, with_true_depth
 from client_sim.ir_camera import FOODCAM, PHONE
 from server.pipeline.run import measure_scene
 from server.pipeline.uncertainty import UncertaintyParams
@@ -106,8 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         f"settings: seed={args.seed}, rig {rig.name}, trial 0 of each of {args.positions} positions per model, "
         "masks supplied, no labels; volume errors and gaps in % of the true volume"
     )
-    layout = [t for t in F.table4_layout(args.seed, args.positions, 1) if t.trial == 0]
-    yaw = float(np.random.default_rng(args.seed).uniform(0, 2 * np.pi))
+    layout, yaw = first_trials(args.seed, args.positions)
     models: dict = {}
     rows = []
     print(

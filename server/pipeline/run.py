@@ -29,6 +29,7 @@ Each stage's wall time is returned in `timings_ms`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import zlib
 from contextlib import contextmanager
@@ -168,16 +169,16 @@ def run_pipeline(
                     "retake the capture with the depth sensor active"
                 )
             with timer("support"):
-                plate_fractions = _plate_fractions(pending.references, di, rgb_i)
-                support = fit_support(
+                support_off = functools.partial(
+                    fit_support,
                     cond,
                     di,
-                    reach.covered,
                     gravity=inputs.gravity,
                     step_m=depth.step_m,
-                    plate_fractions=plate_fractions,
+                    plate_fractions=_plate_fractions(pending.references, di, rgb_i),
                     params=params.support,
                 )
+                support = support_off(reach.covered)
             with timer("scale"):
                 scale = DepthScale(relative_sd=params.scale.default_relative_sd)
                 if inputs.reference.type == "plate":
@@ -203,16 +204,7 @@ def run_pipeline(
                 # The items' own edges for the support measured around them; the plane and the
                 # plate's scale stay the reach's.
                 with timer("support"):
-                    support = fit_support(
-                        cond,
-                        di,
-                        fp.covered,
-                        gravity=inputs.gravity,
-                        step_m=depth.step_m,
-                        plate_fractions=plate_fractions,
-                        params=params.support,
-                        plane=support.plane,
-                    )
+                    support = support_off(fp.covered, plane=support.plane)
             volumes = []
             for k, item in enumerate(found.items):
                 with timer("items"):

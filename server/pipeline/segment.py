@@ -217,30 +217,31 @@ class OnnxSegmenter:
         )
 
     def _read_threshold(self, text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            value = float("nan")
-        if not 0.0 <= value <= 1.0:
-            raise ModelError(
-                f"segmenter {self.path} has metadata score_threshold={text!r}; it must be a number in 0..1 "
-                "(fix the file's metadata, or set FOODVOL_SCORE_THRESHOLD to override it)"
-            )
-        return value
+        return self._read_share(
+            text,
+            f"segmenter {self.path} has metadata score_threshold={text!r}; it must be a number in 0..1 "
+            "(fix the file's metadata, or set FOODVOL_SCORE_THRESHOLD to override it)",
+        )
 
     def _read_floor(self, text: str | None) -> float:
         """The metadata's `score_floor`: the graph leaves out detections scoring below it."""
         if text is None:
             return 0.0
+        return self._read_share(
+            text,
+            f"score_floor {text!r} in the metadata of {self.path.name} is not a number in 0..1; "
+            "re-export the model or remove the key",
+        )
+
+    @staticmethod
+    def _read_share(text: str, error: str) -> float:
+        """A metadata value that must be a number in 0..1; ModelError(error) otherwise."""
         try:
             value = float(text)
         except ValueError:
             value = float("nan")
         if not 0.0 <= value <= 1.0:
-            raise ModelError(
-                f"score_floor {text!r} in the metadata of {self.path.name} is not a number in 0..1; "
-                "re-export the model or remove the key"
-            )
+            raise ModelError(error)
         return value
 
     def _read_labels(self, meta: dict[str, str]) -> tuple[str, ...]:

@@ -163,7 +163,8 @@ def test_occlusions_take_the_background_and_foodcam_blends_them():
     assert np.any((fc[:, 90:100] > 11.0) & (fc[:, 90:100] < 19.0))
 
 
-def test_stereo_capture_goes_through_measure_scene():
+def _box_stereo_capture():
+    """A 60 x 50 x 30 mm (90 mL) box on the table seen by the pair: (inputs, instance image)."""
     box = Box(lo=(-0.03, -0.025, 0.0), hi=(0.03, 0.025, 0.03))
     left, right, _, idx, pose = _pair([box])
     inputs = CaptureInputs(
@@ -172,6 +173,11 @@ def test_stereo_capture_goes_through_measure_scene():
         gravity=pose.gravity_camera(),
         stereo=StereoPair(left=left, right=right, intrinsics=K, baseline_m=BASELINE),
     )
+    return inputs, idx
+
+
+def test_stereo_capture_goes_through_measure_scene():
+    inputs, idx = _box_stereo_capture()
     out = measure_scene(inputs, [idx == 0], ["brownie"])
     item = out.items[0]
     # a calibrated pair's depth is metric: its scale sd is the calibration's, not depth from motion's
@@ -281,13 +287,6 @@ def test_item_regions_are_the_items_largest_share_of_each_stereo_pixel():
 def test_a_label_free_stereo_item_sd_covers_its_error():
     # Without a label the box's gap share is read from the stereo depth; the sd carries that
     # share's measured error and the item-wide height error, and covers the volume's error.
-    box = Box(lo=(-0.03, -0.025, 0.0), hi=(0.03, 0.025, 0.03))
-    left, right, _, idx, pose = _pair([box])
-    inputs = CaptureInputs(
-        rgb=np.zeros((240, 320, 3), np.uint8),
-        rgb_intrinsics=K,
-        gravity=pose.gravity_camera(),
-        stereo=StereoPair(left=left, right=right, intrinsics=K, baseline_m=BASELINE),
-    )
+    inputs, idx = _box_stereo_capture()
     item = measure_scene(inputs, [idx == 0], [None]).items[0]
     assert abs(item.volume_ml - 90.0) < 2.0 * item.volume_ml_sd
