@@ -3,7 +3,9 @@
 `Processor.process(capture_pk, inputs=None)` is the one processing entry point: the embedded
 default calls it in process with the inputs the ingest decoded, and a worker calls it with the
 capture id alone, decoding the stored blobs through the same decode stage. Its `pipeline`
-attribute (CaptureInputs -> PipelineOutput) is swappable, e.g. by tests that inject a failure.
+attribute (CaptureInputs -> PipelineOutput) is swappable, e.g. by tests that inject a failure; one
+that takes an `artefacts` keyword (run_pipeline) hands its pictures over as soon as they are final,
+and they are stored while the run goes on (ArtefactWrites).
 A failure of any kind leaves the capture stored, marked failed, with its error. Every run adds
 a result version with its own artefacts; older versions keep theirs.
 
@@ -22,6 +24,7 @@ Concurrent runs are bounded by a semaphore (`slot()`), sized from the memory one
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import os
@@ -30,6 +33,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta
 
@@ -111,21 +115,61 @@ def _png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def encode_artefacts(output: PipelineOutput) -> dict[str, bytes]:
-    """The result's artefacts as stored: kind -> bytes (PNG; the bowl levels JSON). The PNGs
-    are compressed side by side (OpenCV releases the GIL)."""
+# How each image artefact is stored, by the name run_pipeline gives it (ArtefactSink).
+_ENCODERS: dict[str, Callable[[np.ndarray], bytes]] = {
+    "depth_used": encode_depth_png16_mm,
+    "item_labels": _png,
+    "reference_labels": _png,
+}
+
+
+def _images(output: PipelineOutput) -> dict[str, np.ndarray]:
     a = output.artefacts
-    encoders = {}
-    if a.depth_used_m is not None:
-        encoders["depth_used"] = lambda: encode_depth_png16_mm(a.depth_used_m)
-    if a.item_labels is not None:
-        encoders["item_labels"] = lambda: _png(a.item_labels)
-    if a.reference_labels is not None:
-        encoders["reference_labels"] = lambda: _png(a.reference_labels)
-    out = dict(zip(encoders, pool().map(lambda encode: encode(), encoders.values())))
-    if a.overlay_levels:
-        out["overlay_levels"] = levels_json(a.overlay_levels)
-    return out
+    found = {"depth_used": a.depth_used_m, "item_labels": a.item_labels, "reference_labels": a.reference_labels}
+    return {kind: image for kind, image in found.items() if image is not None}
+
+
+class ArtefactWrites:
+    """The pipeline's ArtefactSink: each picture it hands over is encoded and written on the
+    pipeline's pool at once, while the run goes on. `stored(output)` then gives every artefact of
+    the output as (sha256, size), waiting for those started and writing the rest (or any that
+    differs from what was handed over). A run that fails leaves what it wrote to the orphan sweep."""
+
+    def __init__(self, blobs: BlobStore) -> None:
+        self.blobs = blobs
+        self._started: dict[str, tuple[np.ndarray, Future]] = {}
+
+    def __call__(self, kind: str, image: np.ndarray) -> None:
+        if kind in _ENCODERS:
+            self._started[kind] = (image, pool().submit(self._write, kind, image))
+
+    def _write(self, kind: str, image: np.ndarray) -> tuple[str, int]:
+        data = _ENCODERS[kind](image)
+        return self.blobs.put(data), len(data)
+
+    def stored(self, output: PipelineOutput) -> dict[str, tuple[str, int]]:
+        images = _images(output)
+        early = {
+            kind: started[1]
+            for kind, started in self._started.items()
+            if kind in images and (started[0] is images[kind] or np.array_equal(started[0], images[kind]))
+        }
+        # the rest compressed side by side (OpenCV releases the GIL)
+        kinds = [kind for kind in images if kind not in early]
+        rest = dict(zip(kinds, pool().map(lambda kind: _ENCODERS[kind](images[kind]), kinds)))
+        if output.artefacts.overlay_levels:
+            rest["overlay_levels"] = levels_json(output.artefacts.overlay_levels)
+        shas = self.blobs.put_many(list(rest.values()))
+        stored = {kind: future.result() for kind, future in early.items()}
+        stored.update({kind: (sha, len(data)) for (kind, data), sha in zip(rest.items(), shas)})
+        return stored
+
+
+def _takes_keyword(fn: Callable, name: str) -> bool:
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin)
+        return False
 
 
 class Processor:
@@ -151,6 +195,7 @@ class Processor:
         self.lease_s = float(lease_s)
         self.max_runs = max_runs
         self._runs = threading.BoundedSemaphore(max_runs)
+        self._hands_over_artefacts = _takes_keyword(pipeline, "artefacts")
         # Names this process in claimed_by; each claim adds its own run id.
         self.holder = f"{socket.gethostname()[:30]}:{os.getpid()}"
 
@@ -231,10 +276,14 @@ class Processor:
                     with self.session_factory() as session:
                         inputs = self.load_inputs(session, session.get(Capture, capture_pk))
                     timings["decode"] = (time.perf_counter() - t0) * 1000.0
-                output = self.pipeline(inputs)
+                writes = ArtefactWrites(self.blobs)
+                if self._hands_over_artefacts:
+                    output = self.pipeline(inputs, artefacts=writes)
+                else:
+                    output = self.pipeline(inputs)
                 inputs = None  # the arrays may go before the result is encoded
                 timings.update(output.timings_ms)
-                if not self._store_success(capture_pk, run, output, timings, settle):
+                if not self._store_success(capture_pk, run, output, writes, timings, settle):
                     return self._status(capture_pk)
                 log.info(
                     "capture %s done: %d items, %s",
@@ -387,13 +436,17 @@ class Processor:
         return (current or 0) + 1
 
     def _store_success(
-        self, capture_pk: str, run: str, output: PipelineOutput, timings: dict[str, float], settle: Settle | None
+        self,
+        capture_pk: str,
+        run: str,
+        output: PipelineOutput,
+        writes: ArtefactWrites,
+        timings: dict[str, float],
+        settle: Settle | None,
     ) -> bool:
         """Store the run's result if it still holds the lease; False if it lost it."""
         t0 = time.perf_counter()
-        encoded = encode_artefacts(output)
-        shas = self.blobs.put_many(list(encoded.values()))
-        stored = {kind: (sha, len(data)) for (kind, data), sha in zip(encoded.items(), shas)}
+        stored = writes.stored(output)
         with self.session_factory() as session:
             capture = self._hold(session, capture_pk, run)
             if capture is None:

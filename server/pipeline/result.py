@@ -10,12 +10,18 @@ from __future__ import annotations
 import dataclasses
 import math
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 
 import numpy as np
 
 PIPELINE_VERSION = "foodvol-pipeline/0.2.0"
+
+# What run_pipeline hands each image artefact to ("item_labels", "reference_labels",
+# "depth_used") as soon as it is final, as the output's Artefacts will hold it: the caller can
+# store the pictures while the items are still being measured.
+ArtefactSink = Callable[[str, np.ndarray], None]
 
 
 def _f(description: str, unit: str | None = None, *, export: bool = True, default=None):

@@ -18,7 +18,8 @@
       uncertainty  uncertainty.item_volume   millilitres with their sd
     layout      layout.item_positions_mm   where each item lies on the support plane
     nutrition   nutrition.item_result      food, mass, energy and macronutrients
-    artefacts   label images, the depth used, a bowl's volume levels (the overlay is drawn from them)
+    artefacts   label images, the depth used, a bowl's volume levels (the overlay is drawn from them);
+                on a plate or table the pictures go to the caller's sink before the items are measured
 
 Pure: arrays and dataclasses in, a `PipelineOutput` out, no database and no file I/O (the
 nutrient lookups go through the FoodResolver passed in). The server calls it in process, a
@@ -58,12 +59,12 @@ from server.pipeline.items import FoundItems, Item, PendingItems, Segmenter, sta
 from server.pipeline.layout import at_position, item_positions_mm
 from server.pipeline.nutrition import FoodResolver, item_result
 from server.pipeline.plate_rim import DepthScale, ScaleParams, plate_scale, with_known_scale
-from server.pipeline.result import Artefacts, PipelineOutput, Quality
+from server.pipeline.result import Artefacts, ArtefactSink, PipelineOutput, Quality
 from server.pipeline.shapes import shape_prior
 from server.pipeline.stereo import StereoParams
 from server.pipeline.support import Support, SupportParams, fit_support
 from server.pipeline.uncertainty import ItemVolume, UncertaintyParams, item_volume
-from server.pipeline.working import to_upload_frame
+from server.pipeline.working import labels_in_upload_frame, to_upload_frame
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,7 @@ def run_pipeline(
     foods: FoodResolver | None = None,
     params: PipelineParams = PipelineParams(),
     found: FoundItems | None = None,
+    artefacts: ArtefactSink | None = None,
 ) -> PipelineOutput:
     """Measure one capture: items, volumes and nutrients.
 
@@ -113,6 +115,8 @@ def run_pipeline(
     segmenter : used when inputs.masks is None and `found` is not given
     foods : nutrient resolver; without it items carry volumes but no nutrients
     found : the items, when the caller has them already (benchmarks, offline reruns)
+    artefacts : given each image artefact once it is final (on a plate or table, before the
+        items are measured), e.g. to store it meanwhile
     Raises PipelineError subclasses (DegenerateGeometry, ModelError) on unmeasurable input.
     The numeric libraries run single-threaded in this process from the first call on
     (core.threads: the arrays are small, and captures run concurrently instead).
@@ -120,6 +124,13 @@ def run_pipeline(
     limit_numeric_threads()
     timer = _Timer()
     rgb_i = inputs.rgb_intrinsics
+    images: dict[str, np.ndarray] = {}  # the image artefacts known so far
+
+    def publish(kind: str, image: np.ndarray) -> None:
+        images[kind] = image
+        if artefacts is not None:
+            artefacts(kind, image)
+
     with timer("segment"):
         pending = (
             start_items(inputs, segmenter) if found is None else PendingItems.done(found, (rgb_i.height, rgb_i.width))
@@ -197,6 +208,13 @@ def run_pipeline(
                 if depth.stereo is not None:
                     scale = with_known_scale(scale, params.stereo.scale_relative_sd)
             found = _items(pending, timer)
+            with timer("artefacts"):
+                publish("item_labels", labels_in_upload_frame(found.label_image((rgb_i.height, rgb_i.width)), inputs))
+                publish(
+                    "reference_labels",
+                    labels_in_upload_frame(found.reference_image((rgb_i.height, rgb_i.width)), inputs),
+                )
+                publish("depth_used", np.where(cond.valid, cond.depth_m * scale.factor, 0.0).astype(np.float32))
             masks = [item.mask for item in found.items]
             with timer("footprint"):
                 fp = item_footprints(masks, di, rgb_i, params.footprint)
@@ -228,7 +246,7 @@ def run_pipeline(
                 warnings=tuple(quality_warnings),
                 **_stereo_quality(depth, cond, support),
             )
-            depth_used = np.where(cond.valid, cond.depth_m * scale.factor, 0.0).astype(np.float32)
+            depth_used = images["depth_used"]
             with timer("layout"):
                 positions = item_positions_mm(
                     masks, fp, cond.valid, support.points_m, support.plane, rgb_i, scale.factor
@@ -239,10 +257,13 @@ def run_pipeline(
             if positions is not None:
                 results = tuple(at_position(r, p) for r, p in zip(results, positions))
         with timer("artefacts"):
-            labels = found.label_image((rgb_i.height, rgb_i.width))
-            artefacts = Artefacts(
-                item_labels=labels,
-                reference_labels=found.reference_image((rgb_i.height, rgb_i.width)),
+            shape = (rgb_i.height, rgb_i.width)
+            if "item_labels" not in images:
+                images["item_labels"] = found.label_image(shape)
+                images["reference_labels"] = found.reference_image(shape)
+            pictures = Artefacts(
+                item_labels=images["item_labels"],
+                reference_labels=images["reference_labels"],
                 depth_used_m=depth_used,
                 overlay_levels=levels,
             )
@@ -254,7 +275,7 @@ def run_pipeline(
             bowl=bowl,
             model_version=found.model_version,
             nutrient_db_version=foods.version() if foods is not None else None,
-            artefacts=artefacts,
+            artefacts=pictures,
             timings_ms=timer.ms,
         )
         return to_upload_frame(output, inputs)

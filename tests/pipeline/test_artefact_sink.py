@@ -1,0 +1,65 @@
+"""run_pipeline hands each picture over once it is final, exactly as the output holds it, and the
+processor stores what was handed over, or the output's own picture where they differ."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from core.metadata import CaptureMetadata
+from server.blobs import LocalBlobStore
+from server.pipeline.decode import Limits, decode_capture
+from server.pipeline.run import run_pipeline
+from server.processing import ArtefactWrites
+from tests.server.synthetic import make_box_capture
+
+IMAGES = ("item_labels", "reference_labels", "depth_used")
+
+
+def _inputs(limits: Limits = Limits()):
+    cap = make_box_capture(0, with_masks=True)
+    parts = {k: v[1] for k, v in cap.files.items()}
+    return decode_capture(CaptureMetadata.model_validate(cap.metadata), parts, limits=limits)
+
+
+def _picture(out, kind: str) -> np.ndarray:
+    a = out.artefacts
+    return {"item_labels": a.item_labels, "reference_labels": a.reference_labels, "depth_used": a.depth_used_m}[kind]
+
+
+def test_the_pictures_handed_over_are_the_outputs():
+    # A working resolution below the upload's (320x240): the labels are handed over in the
+    # upload's pixels.
+    for limits in (Limits(), Limits(working_pixels=160 * 120)):
+        inputs = _inputs(limits)
+        assert (inputs.upload_size is None) == (limits == Limits())
+        handed: dict[str, np.ndarray] = {}
+        out = run_pipeline(inputs, artefacts=handed.__setitem__)
+        assert sorted(handed) == sorted(IMAGES)
+        for kind in IMAGES:
+            assert handed[kind] is _picture(out, kind)
+        w, h = inputs.upload_size or (inputs.rgb.shape[1], inputs.rgb.shape[0])
+        assert out.artefacts.item_labels.shape == (h, w)
+
+
+def test_stored_artefacts_are_the_outputs_even_when_a_handed_over_one_differs(tmp_path):
+    blobs = LocalBlobStore(tmp_path)
+    writes = ArtefactWrites(blobs)
+    out = run_pipeline(_inputs(), artefacts=writes)
+    # Stored as handed over: the blobs decode to the output's pictures.
+    stored = writes.stored(out)
+    assert sorted(stored) == sorted(IMAGES)
+    labels = cv2.imdecode(np.frombuffer(blobs.get(stored["item_labels"][0]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(labels, out.artefacts.item_labels)
+    assert stored["item_labels"][1] == len(blobs.get(stored["item_labels"][0]))
+
+    # An output whose picture is not the one handed over stores its own.
+    changed = out.artefacts.item_labels.copy()
+    changed[0, 0] = 7
+    other = dataclasses.replace(out, artefacts=dataclasses.replace(out.artefacts, item_labels=changed))
+    restored = writes.stored(other)
+    assert restored["reference_labels"] == stored["reference_labels"]
+    again = cv2.imdecode(np.frombuffer(blobs.get(restored["item_labels"][0]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(again, changed)
