@@ -64,7 +64,7 @@ from server.pipeline.shapes import shape_prior
 from server.pipeline.stereo import StereoParams
 from server.pipeline.support import Support, SupportParams, fit_support
 from server.pipeline.uncertainty import ItemVolume, UncertaintyParams, item_volume
-from server.pipeline.working import labels_in_upload_frame, to_upload_frame
+from server.pipeline.working import to_upload_frame
 
 
 @dataclass(frozen=True)
@@ -209,12 +209,12 @@ def run_pipeline(
                     scale = with_known_scale(scale, params.stereo.scale_relative_sd)
             found = _items(pending, timer)
             with timer("artefacts"):
-                publish("item_labels", labels_in_upload_frame(found.label_image((rgb_i.height, rgb_i.width)), inputs))
-                publish(
-                    "reference_labels",
-                    labels_in_upload_frame(found.reference_image((rgb_i.height, rgb_i.width)), inputs),
-                )
                 publish("depth_used", np.where(cond.valid, cond.depth_m * scale.factor, 0.0).astype(np.float32))
+                # Label images scaled up to an upload above the working resolution wait for the end:
+                # held through the items' measurement, they would raise the run's peak memory.
+                if inputs.upload_size is None:
+                    publish("item_labels", found.label_image((rgb_i.height, rgb_i.width)))
+                    publish("reference_labels", found.reference_image((rgb_i.height, rgb_i.width)))
             masks = [item.mask for item in found.items]
             with timer("footprint"):
                 fp = item_footprints(masks, di, rgb_i, params.footprint)

@@ -97,14 +97,6 @@ def to_working(inputs: CaptureInputs, max_pixels: int = DEFAULT_WORKING_PIXELS) 
     )
 
 
-def labels_in_upload_frame(labels: np.ndarray, inputs: CaptureInputs) -> np.ndarray:
-    """A label image of the working rgb in the uploaded rgb's pixels (nearest label); one
-    already at the upload's size is returned as it is."""
-    if inputs.upload_size is None or labels.shape[::-1] == tuple(inputs.upload_size):
-        return labels
-    return cv2.resize(labels, tuple(inputs.upload_size), interpolation=cv2.INTER_NEAREST)
-
-
 def to_upload_frame(output: PipelineOutput, inputs: CaptureInputs) -> PipelineOutput:
     """The result in the uploaded rgb's pixels (API.md: masks at rgb resolution, boxes in rgb
     pixels): label images scaled up by nearest label, item boxes (pixel edges) and a bowl's
@@ -116,7 +108,7 @@ def to_upload_frame(output: PipelineOutput, inputs: CaptureInputs) -> PipelineOu
     sx, sy = w / ww, h / wh
 
     def up(labels: np.ndarray | None) -> np.ndarray | None:
-        return None if labels is None else labels_in_upload_frame(labels, inputs)
+        return None if labels is None else cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
 
     def box(b: tuple[float, ...]) -> tuple[float, ...]:
         return tuple(float(v) * (sx if k % 2 == 0 else sy) for k, v in enumerate(b)) if len(b) == 4 else b

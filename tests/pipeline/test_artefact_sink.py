@@ -30,18 +30,22 @@ def _picture(out, kind: str) -> np.ndarray:
 
 
 def test_the_pictures_handed_over_are_the_outputs():
-    # A working resolution below the upload's (320x240): the labels are handed over in the
-    # upload's pixels.
-    for limits in (Limits(), Limits(working_pixels=160 * 120)):
-        inputs = _inputs(limits)
-        assert (inputs.upload_size is None) == (limits == Limits())
-        handed: dict[str, np.ndarray] = {}
-        out = run_pipeline(inputs, artefacts=handed.__setitem__)
-        assert sorted(handed) == sorted(IMAGES)
-        for kind in IMAGES:
-            assert handed[kind] is _picture(out, kind)
-        w, h = inputs.upload_size or (inputs.rgb.shape[1], inputs.rgb.shape[0])
-        assert out.artefacts.item_labels.shape == (h, w)
+    handed: dict[str, np.ndarray] = {}
+    out = run_pipeline(_inputs(), artefacts=handed.__setitem__)
+    assert sorted(handed) == sorted(IMAGES)
+    for kind in IMAGES:
+        assert handed[kind] is _picture(out, kind)
+
+
+def test_labels_scaled_up_to_a_larger_upload_are_not_handed_over():
+    # Measured at 160x120 for a 320x240 upload: the label images are made at the end, in the
+    # upload's pixels, and only the depth used is handed over early.
+    inputs = _inputs(Limits(working_pixels=160 * 120))
+    assert inputs.upload_size == (320, 240)
+    handed: dict[str, np.ndarray] = {}
+    out = run_pipeline(inputs, artefacts=handed.__setitem__)
+    assert sorted(handed) == ["depth_used"] and handed["depth_used"] is out.artefacts.depth_used_m
+    assert out.artefacts.item_labels.shape == (240, 320)
 
 
 def test_stored_artefacts_are_the_outputs_even_when_a_handed_over_one_differs(tmp_path):
