@@ -27,7 +27,7 @@ import struct
 import tempfile
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -70,7 +70,12 @@ class BlobStore(ABC):
         an orphan that the sweep (server/blob_gc.py) removes, as after any failed upload."""
         if len(datas) < 2:
             return [self.put(data) for data in datas]
-        return list(_writers().map(self.put, datas))
+        return [f.result() for f in self.start_puts(datas)]
+
+    def start_puts(self, datas: Sequence[bytes]) -> list[Future[str]]:
+        """`put` of each on the writer threads, returning at once: each future's result is the
+        blob's digest once it is stored (put_many, for a caller with work to do meanwhile)."""
+        return [_writers().submit(self.put, data) for data in datas]
 
     @abstractmethod
     def get(self, sha256: str) -> bytes:

@@ -34,7 +34,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from core.errors import Conflict, IdempotencyConflict, InvalidInput, PayloadTooLarge
 from core.metadata import CaptureMetadata, check_text
 from server.auth import Principal, capture_study
-from server.blobs import BlobStore, strip_metadata
+from server.blobs import BlobStore, sha256_hex, strip_metadata
 from server.db.models import Capture, CaptureBlob, utc
 from server.db.session import DEFER_SYNC
 from server.pipeline.decode import PARTS, Limits, content_type_of, decode_capture
@@ -230,16 +230,20 @@ def ingest_capture(
         updated_at=now,
     )
     stored = {name: strip_metadata(parts[name]) for name in PARTS if name in parts}  # may raise: before any write
-    for (name, data), sha in zip(stored.items(), blobs.put_many(list(stored.values()))):
+    # The blobs are written while the rows are made; the rows commit only once they are stored.
+    writes = blobs.start_puts(list(stored.values()))
+    for name, data in stored.items():
         capture.blobs.append(
-            CaptureBlob(kind=name, sha256=sha, size_bytes=len(data), content_type=content_type_of(data))
+            CaptureBlob(kind=name, sha256=sha256_hex(data), size_bytes=len(data), content_type=content_type_of(data))
         )
     run = claim(capture) if claim is not None else None
     session.add(capture)
     try:
+        session.flush()
         if enqueue is not None:
-            session.flush()
             enqueue(session, capture.id)
+        for write in writes:
+            write.result()
         session.commit()
     except IntegrityError:
         # A concurrent identical post won the race on (study_id, device_id, capture_id).
