@@ -106,7 +106,12 @@ def share_outside_depth(mask: np.ndarray, depth: Intrinsics, rgb: Intrinsics) ->
     n = int(m.sum())
     if n == 0:
         return 0.0
-    vr, ur = np.nonzero(m)
-    ud, vd = rgb_to_depth(depth, rgb, ur.astype(np.float64), vr.astype(np.float64))
-    outside = (ud < -0.5) | (ud > depth.width - 0.5) | (vd < -0.5) | (vd > depth.height - 0.5)
-    return float(outside.sum()) / n
+    # A pixel's column alone says whether its ray is beside the depth image, and its row whether
+    # it is above or below; the columns (rows) inside form one run, as the map is affine.
+    ud, vd = rgb_to_depth(depth, rgb, np.arange(m.shape[1], dtype=np.float64), np.arange(m.shape[0], dtype=np.float64))
+    cols = np.flatnonzero((ud >= -0.5) & (ud <= depth.width - 0.5))
+    rows = np.flatnonzero((vd >= -0.5) & (vd <= depth.height - 0.5))
+    if len(cols) == 0 or len(rows) == 0:
+        return 1.0
+    inside = int(m[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1].sum())
+    return float(n - inside) / n
