@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from core.camera import Intrinsics
 from core.errors import InvalidInput
 from server.pipeline.align import area_fractions, depth_to_rgb, rgb_to_depth, share_outside_depth
 
@@ -68,3 +69,33 @@ def test_mask_outside_the_depth_band_is_reported():
 def test_wrong_mask_shape_is_a_clear_error():
     with pytest.raises(InvalidInput, match="rgb resolution"):
         area_fractions(np.zeros((90, 160), bool), DEPTH, RGB)
+
+
+def test_share_outside_depth_matches_mapping_every_pixel():
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        width, height = int(rng.integers(20, 400)), int(rng.integers(20, 300))
+        rgb = Intrinsics(
+            fx=rng.uniform(100, 900),
+            fy=rng.uniform(100, 900),
+            cx=rng.uniform(0, width),
+            cy=rng.uniform(0, height),
+            width=width,
+            height=height,
+        )
+        if trial % 2:  # half the rgb's scale: pixel edges meet the depth image's edges exactly
+            depth = Intrinsics(
+                fx=rgb.fx / 2,
+                fy=rgb.fy / 2,
+                cx=(rgb.cx - 0.5) / 2,
+                cy=(rgb.cy - 0.5) / 2 - 7,
+                width=width // 2,
+                height=height // 3,
+            )
+        else:
+            depth = Intrinsics(fx=200.0, fy=200.0, cx=rng.uniform(0, 160), cy=rng.uniform(0, 90), width=160, height=90)
+        mask = rng.random((height, width)) < rng.uniform(0.05, 1.0)
+        v, u = np.nonzero(mask)
+        ud, vd = rgb_to_depth(depth, rgb, u.astype(np.float64), v.astype(np.float64))
+        beside = (ud < -0.5) | (ud > depth.width - 0.5) | (vd < -0.5) | (vd > depth.height - 0.5)
+        assert share_outside_depth(mask, depth, rgb) == beside.sum() / len(u)
