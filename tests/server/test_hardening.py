@@ -216,16 +216,20 @@ def _submit_here(api, ids, cap):
     state = api.app.state
     principal = Principal(token_id="t", role="device", study_id=ids["study"], device_id=ids["device"])
     upload = CaptureUpload(json.dumps(cap.metadata), _parts(cap))
-    commits, wrote, me = [], [False], threading.get_ident()
+    commits, wrote, me = [], {}, threading.get_ident()
+
+    def mine() -> bool:
+        # This thread's, and the capture's own commit that runs beside its measurement; not the
+        # maintenance loop's.
+        return threading.get_ident() == me or threading.current_thread().name.startswith("ingest-commit")
 
     def on_execute(conn, cursor, statement, parameters, context, executemany):
-        if threading.get_ident() == me and cursor.rowcount > 0 and statement.split(None, 1)[0].upper() in DML:
-            wrote[0] = True
+        if mine() and cursor.rowcount > 0 and statement.split(None, 1)[0].upper() in DML:
+            wrote[threading.get_ident()] = True
 
     def on_commit(conn):
-        if threading.get_ident() == me:  # not the maintenance loop's commits
-            commits.append((waits_for_disk(conn), wrote[0]))
-            wrote[0] = False
+        if mine():
+            commits.append((waits_for_disk(conn), wrote.pop(threading.get_ident(), False)))
 
     event.listen(state.engine, "after_cursor_execute", on_execute)
     event.listen(state.engine, "commit", on_commit)
@@ -254,17 +258,19 @@ def test_the_answer_is_what_its_commit_stored(api, ids):
     # answer is that, not the result that never committed.
     factory, me, commits = api.app.state.session_factory, threading.get_ident(), []
 
-    def fail_the_second(session):
+    def fail_the_first(session):
+        # The ingest's commit runs on its own thread, beside the measurement: this thread's
+        # first is the result's.
         if threading.get_ident() == me:
             commits.append(session)
-            if len(commits) == 2:  # the first is the ingest's
+            if len(commits) == 1:
                 raise OSError("No space left on device")
 
-    event.listen(factory, "before_commit", fail_the_second)
+    event.listen(factory, "before_commit", fail_the_first)
     try:
         answer, _ = _submit_here(api, ids, capture_for(ids, seed=342))
     finally:
-        event.remove(factory, "before_commit", fail_the_second)
+        event.remove(factory, "before_commit", fail_the_first)
     assert answer.status == 201 and answer.body["status"] == "failed", answer.body
     with factory() as s:
         stored = s.get(Capture, answer.capture_pk)
