@@ -195,7 +195,6 @@ class Processor:
         self.lease_s = float(lease_s)
         self.max_runs = max_runs
         self._runs = threading.BoundedSemaphore(max_runs)
-        self._hands_over_artefacts = _takes_keyword(pipeline, "artefacts")
         # Names this process in claimed_by; each claim adds its own run id.
         self.holder = f"{socket.gethostname()[:30]}:{os.getpid()}"
 
@@ -277,7 +276,8 @@ class Processor:
                         inputs = self.load_inputs(session, session.get(Capture, capture_pk))
                     timings["decode"] = (time.perf_counter() - t0) * 1000.0
                 writes = ArtefactWrites(self.blobs)
-                if self._hands_over_artefacts:
+                # read at each run, not once: `pipeline` may be swapped for one without the keyword
+                if _takes_keyword(self.pipeline, "artefacts"):
                     output = self.pipeline(inputs, artefacts=writes)
                 else:
                     output = self.pipeline(inputs)
