@@ -130,22 +130,25 @@ def _images(output: PipelineOutput) -> dict[str, np.ndarray]:
 
 
 class ArtefactWrites:
-    """The pipeline's ArtefactSink: each picture it hands over is encoded and written on the
-    pipeline's pool at once, while the run goes on. `stored(output)` then gives every artefact of
-    the output as (sha256, size), waiting for those started and writing the rest (or any that
-    differs from what was handed over). A run that fails leaves what it wrote to the orphan sweep."""
+    """The pipeline's ArtefactSink: each picture it hands over is encoded on the pipeline's pool
+    and written on the blob store's writer threads at once, while the run goes on. `stored(output)`
+    then gives every artefact of the output as (sha256, size), waiting for those started and
+    writing the rest (or any that differs from what was handed over). A run that fails leaves what
+    it wrote to the orphan sweep."""
 
     def __init__(self, blobs: BlobStore) -> None:
         self.blobs = blobs
-        self._started: dict[str, tuple[np.ndarray, Future]] = {}
+        self._started: dict[str, tuple[np.ndarray, Future[tuple[Future[str], int]]]] = {}
 
     def __call__(self, kind: str, image: np.ndarray) -> None:
         if kind in _ENCODERS:
-            self._started[kind] = (image, pool().submit(self._write, kind, image))
+            self._started[kind] = (image, pool().submit(self._encode_and_put, kind, image))
 
-    def _write(self, kind: str, image: np.ndarray) -> tuple[str, int]:
+    def _encode_and_put(self, kind: str, image: np.ndarray) -> tuple[Future[str], int]:
+        # The write waits on the disk or the network: on the pipeline's few threads it would hold
+        # up the OpenCV work of the captures running beside this one.
         data = _ENCODERS[kind](image)
-        return self.blobs.put(data), len(data)
+        return self.blobs.start_puts([data])[0], len(data)
 
     def stored(self, output: PipelineOutput) -> dict[str, tuple[str, int]]:
         images = _images(output)
@@ -160,7 +163,10 @@ class ArtefactWrites:
         if output.artefacts.overlay_levels:
             rest["overlay_levels"] = levels_json(output.artefacts.overlay_levels)
         shas = self.blobs.put_many(list(rest.values()))
-        stored = {kind: future.result() for kind, future in early.items()}
+        stored = {}
+        for kind, encoded in early.items():
+            put, size = encoded.result()
+            stored[kind] = (put.result(), size)
         stored.update({kind: (sha, len(data)) for (kind, data), sha in zip(rest.items(), shas)})
         return stored
 

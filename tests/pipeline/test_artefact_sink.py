@@ -4,6 +4,7 @@ processor stores what was handed over, or the output's own picture where they di
 from __future__ import annotations
 
 import dataclasses
+import threading
 
 import cv2
 import numpy as np
@@ -11,6 +12,8 @@ import numpy as np
 from core.metadata import CaptureMetadata
 from server.blobs import LocalBlobStore
 from server.pipeline.decode import Limits, decode_capture
+from server.pipeline.parallel import pool
+from server.pipeline.result import Artefacts
 from server.pipeline.run import run_pipeline
 from server.processing import ArtefactWrites
 from tests.server.synthetic import make_box_capture
@@ -67,3 +70,29 @@ def test_stored_artefacts_are_the_outputs_even_when_a_handed_over_one_differs(tm
     assert restored["reference_labels"] == stored["reference_labels"]
     again = cv2.imdecode(np.frombuffer(blobs.get(restored["item_labels"][0]), np.uint8), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(again, changed)
+
+
+def test_the_pictures_handed_over_are_not_written_on_the_pipelines_threads(tmp_path):
+    # A store whose writes hang: the pipeline's pool, shared by every run in the process, must
+    # stay free for OpenCV work while they wait (the writes go to the store's writer threads).
+    release = threading.Event()
+
+    class Hanging(LocalBlobStore):
+        def put(self, data: bytes) -> str:
+            release.wait(10.0)
+            return super().put(data)
+
+    blobs = Hanging(tmp_path)
+    depth = np.full((12, 16), 0.5, dtype=np.float32)
+    try:
+        # one picture handed over per pool thread, as by that many runs side by side
+        runs = [ArtefactWrites(blobs) for _ in range(pool()._max_workers)]
+        for writes in runs:
+            writes("depth_used", depth)
+        assert pool().submit(lambda: "free").result(timeout=5.0) == "free"
+    finally:
+        release.set()
+    out = dataclasses.replace(run_pipeline(_inputs()), artefacts=Artefacts(depth_used_m=depth))
+    for writes in runs:
+        sha, size = writes.stored(out)["depth_used"]
+        assert size == len(blobs.get(sha))
