@@ -173,11 +173,12 @@ def ingest_capture(
 ) -> IngestOutcome:
     """Validate a capture completely, then store it (row + blobs) in one commit.
 
-    The blobs are written first (content-addressed, each whole or absent), then the rows and,
-    with enqueue, the capture's job commit in one transaction: a crash before the commit leaves
-    at most unreferenced blobs, which the orphan sweep removes (server/blob_gc.py). With claim,
-    the capture commits claimed by the run that claim returns (a crash after the commit leaves
-    it to be claimed again once that lease ends, as a run that dies does).
+    The blobs (content-addressed, each whole or absent) are written while the rows are made and
+    flushed; the rows and, with enqueue, the capture's job commit in one transaction once every
+    blob is stored: a crash before the commit leaves at most unreferenced blobs, which the
+    orphan sweep removes (server/blob_gc.py). With claim, the capture commits claimed by the run
+    that claim returns (a crash after the commit leaves it to be claimed again once that lease
+    ends, as a run that dies does).
 
     A retry (same device_id and capture_id, same bytes) returns the stored capture; the same
     key with different bytes is IdempotencyConflict. Nothing is stored for a rejected request.
