@@ -37,7 +37,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from core.errors import Conflict, IdempotencyConflict, InvalidInput, PayloadTooLarge
 from core.metadata import CaptureMetadata, check_text
 from server.auth import Principal, capture_study
-from server.blobs import BlobStore, sha256_hex, strip_metadata
+from server.blobs import BlobStore, strip_metadata
 from server.db.models import Capture, CaptureBlob, utc
 from server.db.session import DEFER_SYNC
 from server.pipeline.decode import PARTS, Limits, content_type_of, decode_capture
@@ -186,9 +186,9 @@ def ingest_capture(
 ) -> IngestOutcome:
     """Validate a capture completely, then store it (row + blobs) in one commit.
 
-    The blobs (content-addressed, each whole or absent) are written while the rows are made and
-    flushed; the rows and, with enqueue, the capture's job commit in one transaction once every
-    blob is stored: a crash before the commit leaves at most unreferenced blobs, which the
+    The blobs (content-addressed, each whole or absent) are written first, and the rows name
+    them by the digests the writes return; the rows and, with enqueue, the capture's job commit
+    in one transaction: a crash before the commit leaves at most unreferenced blobs, which the
     orphan sweep removes (server/blob_gc.py). With claim, the capture commits claimed by the run
     that claim returns (a crash after the commit leaves it to be claimed again once that lease
     ends, as a run that dies does).
@@ -247,23 +247,22 @@ def ingest_capture(
         updated_at=now,
     )
     stored = {name: strip_metadata(parts[name]) for name in PARTS if name in parts}  # may raise: before any write
-    # The blobs are written while the rows are made; the rows commit only once they are stored.
+    # The blobs are being written from here on; the rows name them once they are stored.
     writes = blobs.start_puts(list(stored.values()))
-    for name, data in stored.items():
-        capture.blobs.append(
-            CaptureBlob(kind=name, sha256=sha256_hex(data), size_bytes=len(data), content_type=content_type_of(data))
-        )
     run = claim(capture) if claim is not None else None
     stored_outcome = IngestOutcome(capture.id, replayed=False, inputs=inputs, decode_ms=decode_ms, run=run)
 
     def commit() -> IngestOutcome:
+        # Waiting before the first write keeps SQLite's one write lock free for the others meanwhile.
+        for (name, data), write in zip(stored.items(), writes):
+            capture.blobs.append(
+                CaptureBlob(kind=name, sha256=write.result(), size_bytes=len(data), content_type=content_type_of(data))
+            )
         session.add(capture)
         try:
             session.flush()
             if enqueue is not None:
                 enqueue(session, capture.id)
-            for write in writes:
-                write.result()
             session.commit()
         except IntegrityError:
             # A concurrent identical post won the race on (study_id, device_id, capture_id).

@@ -129,6 +129,10 @@ def _images(output: PipelineOutput) -> dict[str, np.ndarray]:
     return {kind: image for kind, image in found.items() if image is not None}
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return a is b or (a.dtype == b.dtype and np.array_equal(a, b))
+
+
 class ArtefactWrites:
     """The pipeline's ArtefactSink: each picture it hands over is encoded on the pipeline's pool
     and written on the blob store's writer threads at once, while the run goes on. `stored(output)`
@@ -155,7 +159,7 @@ class ArtefactWrites:
         early = {
             kind: started[1]
             for kind, started in self._started.items()
-            if kind in images and (started[0] is images[kind] or np.array_equal(started[0], images[kind]))
+            if kind in images and _same(started[0], images[kind])
         }
         # the rest compressed side by side (OpenCV releases the GIL)
         kinds = [kind for kind in images if kind not in early]
