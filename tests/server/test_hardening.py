@@ -10,6 +10,7 @@ import io
 import json
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -275,6 +276,51 @@ def test_the_answer_is_what_its_commit_stored(api, ids):
     with factory() as s:
         stored = s.get(Capture, answer.capture_pk)
         assert stored.status == "failed" and stored.first_response_json == answer.body
+
+
+def test_identical_inline_posts_at_once_store_one_capture_and_one_result(api, ids):
+    # Each ingest's rows commit beside its run: the runs of the posts that lose the race on
+    # (device_id, capture_id) store nothing, and every answer names the one capture.
+    state = api.app.state
+    processor = Processor(
+        state.session_factory, state.blobs, state.processor.pipeline, state.settings.limits, max_runs=4
+    )
+    cap = capture_for(ids, seed=343)
+    principal = Principal(token_id="t", role="device", study_id=ids["study"], device_id=ids["device"])
+    barrier = threading.Barrier(4)
+
+    def post_inline(_):
+        barrier.wait()
+        upload = CaptureUpload(json.dumps(cap.metadata), _parts(cap))
+        return submit_capture(
+            state.session_factory, state.blobs, processor, principal, upload, state.settings.limits, True
+        )
+
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(pool.map(post_inline, range(4)))
+    assert len({a.capture_pk for a in answers}) == 1 and all(a.status in (201, 202) for a in answers)
+    assert sum(not a.replayed for a in answers) == 1
+    with state.session_factory() as s:
+        results = s.scalars(select(Result).where(Result.capture_pk == answers[0].capture_pk)).all()
+    assert [r.status for r in results] == ["done"]
+
+
+def test_a_capture_whose_commit_fails_stores_nothing_and_says_so(api, ids):
+    # The commit that runs beside the measurement fails: the error is the answer, and neither
+    # the capture nor a result of its run is stored.
+    factory = api.app.state.session_factory
+
+    def fail_the_ingest(session):
+        if threading.current_thread().name.startswith("ingest-commit"):
+            raise OSError("No space left on device")
+
+    event.listen(factory, "before_commit", fail_the_ingest)
+    try:
+        with pytest.raises(OSError, match="No space"):
+            _submit_here(api, ids, capture_for(ids, seed=344))
+    finally:
+        event.remove(factory, "before_commit", fail_the_ingest)
+    assert n_captures(api, ids["device"]) == 0  # and so no result, which needs its capture
 
 
 def test_a_202_to_a_retry_waits_for_the_disk_first(api, ids):
