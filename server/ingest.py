@@ -17,14 +17,11 @@ outcome, with the answer, waits for both (server/db/session.py, DEFER_SYNC).
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import hashlib
 import json
 import time
 import uuid
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
@@ -154,22 +151,13 @@ Claim = Callable[[Capture], str]
 class IngestOutcome:
     """capture_pk : the stored capture; replayed : it was stored by an earlier request;
     inputs : the decoded capture (None for a replay), for an inline run without decoding again;
-    run : the run it was claimed for (with claim); commit : with commit_later, the store still
-    to do (its own outcome replaces this one: a replay if a concurrent identical post won)."""
+    run : the run it was claimed for (with claim)."""
 
     capture_pk: str
     replayed: bool
     inputs: CaptureInputs | None = None
     decode_ms: float | None = None
     run: str | None = None
-    commit: Callable[[], IngestOutcome] | None = None
-
-
-@functools.cache
-def _committers() -> ThreadPoolExecutor:
-    # Commits that wait on the disk while their capture is measured: not the pipeline's pool,
-    # whose threads the measurement keeps busy.
-    return ThreadPoolExecutor(max_workers=4, thread_name_prefix="ingest-commit")
 
 
 def ingest_capture(
@@ -182,22 +170,17 @@ def ingest_capture(
     limits: Limits,
     enqueue: Enqueue | None = None,
     claim: Claim | None = None,
-    commit_later: bool = False,
 ) -> IngestOutcome:
     """Validate a capture completely, then store it (row + blobs) in one commit.
 
-    The blobs (content-addressed, each whole or absent) are written first, and the rows name
-    them by the digests the writes return; the rows and, with enqueue, the capture's job commit
-    in one transaction: a crash before the commit leaves at most unreferenced blobs, which the
-    orphan sweep removes (server/blob_gc.py). With claim, the capture commits claimed by the run
-    that claim returns (a crash after the commit leaves it to be claimed again once that lease
-    ends, as a run that dies does).
+    The blobs are written first (content-addressed, each whole or absent), then the rows and,
+    with enqueue, the capture's job commit in one transaction: a crash before the commit leaves
+    at most unreferenced blobs, which the orphan sweep removes (server/blob_gc.py). With claim,
+    the capture commits claimed by the run that claim returns (a crash after the commit leaves
+    it to be claimed again once that lease ends, as a run that dies does).
 
     A retry (same device_id and capture_id, same bytes) returns the stored capture; the same
     key with different bytes is IdempotencyConflict. Nothing is stored for a rejected request.
-    With commit_later the capture is validated and decoded, and its blobs are being written,
-    but the rows are left to the outcome's `commit`, which the caller runs (in this session,
-    which it then no longer uses meanwhile) while it measures the decoded capture.
     """
     meta, doc = parse_metadata(metadata_raw)
     if idempotency_key is not None:
@@ -247,35 +230,25 @@ def ingest_capture(
         updated_at=now,
     )
     stored = {name: strip_metadata(parts[name]) for name in PARTS if name in parts}  # may raise: before any write
-    # The blobs are being written from here on; the rows name them once they are stored.
-    writes = blobs.start_puts(list(stored.values()))
+    for (name, data), sha in zip(stored.items(), blobs.put_many(list(stored.values()))):
+        capture.blobs.append(
+            CaptureBlob(kind=name, sha256=sha, size_bytes=len(data), content_type=content_type_of(data))
+        )
     run = claim(capture) if claim is not None else None
-    stored_outcome = IngestOutcome(capture.id, replayed=False, inputs=inputs, decode_ms=decode_ms, run=run)
-
-    def commit() -> IngestOutcome:
-        # Waiting before the first write keeps SQLite's one write lock free for the others meanwhile.
-        for (name, data), write in zip(stored.items(), writes):
-            capture.blobs.append(
-                CaptureBlob(kind=name, sha256=write.result(), size_bytes=len(data), content_type=content_type_of(data))
-            )
-        session.add(capture)
-        try:
+    session.add(capture)
+    try:
+        if enqueue is not None:
             session.flush()
-            if enqueue is not None:
-                enqueue(session, capture.id)
-            session.commit()
-        except IntegrityError:
-            # A concurrent identical post won the race on (study_id, device_id, capture_id).
-            session.rollback()
-            existing = _existing(session, study_id, meta.device_id, capture_id, fingerprint)
-            if existing is None:
-                raise
-            return IngestOutcome(existing, replayed=True)
-        return stored_outcome
-
-    if commit_later:
-        return dataclasses.replace(stored_outcome, commit=commit)
-    return commit()
+            enqueue(session, capture.id)
+        session.commit()
+    except IntegrityError:
+        # A concurrent identical post won the race on (study_id, device_id, capture_id).
+        session.rollback()
+        existing = _existing(session, study_id, meta.device_id, capture_id, fingerprint)
+        if existing is None:
+            raise
+        return IngestOutcome(existing, replayed=True)
+    return IngestOutcome(capture.id, replayed=False, inputs=inputs, decode_ms=decode_ms, run=run)
 
 
 def _existing(session: Session, study_id: str, device_id: str, capture_id: str, fingerprint: str) -> str | None:
@@ -331,9 +304,8 @@ def submit_capture(
             event.listen(session, "after_commit", lambda _: answered.append(body), once=True)
 
     with processor.slot():
-        # An inline run's capture commits with its claim, not waiting for the disk, while the
-        # run measures it; the run's last commit, which does wait, precedes any answer (or the
-        # barrier below does), and the run stores nothing before the capture has committed.
+        # An inline run's capture commits with its claim, not waiting for the disk: the run's
+        # last commit, which does, precedes any answer (or the barrier below does).
         with session_factory(info={DEFER_SYNC: inline}) as session:
             outcome = ingest_capture(
                 session,
@@ -345,21 +317,9 @@ def submit_capture(
                 limits,
                 enqueue,
                 processor.claim_new if inline else None,
-                commit_later=inline,
             )
-            if outcome.commit is not None:
-                committing = _committers().submit(outcome.commit)
-                try:
-                    processor.run_claimed(
-                        outcome.capture_pk,
-                        outcome.run,
-                        outcome.inputs,
-                        outcome.decode_ms,
-                        first_answer,
-                        ingested=lambda: not committing.result().replayed,
-                    )
-                finally:
-                    outcome = committing.result()  # the commit's failure, if it failed, is the answer
+        if outcome.run is not None:
+            processor.run_claimed(outcome.capture_pk, outcome.run, outcome.inputs, outcome.decode_ms, first_answer)
     if inline and outcome.run is None:
         try:
             # A retry runs its capture only if its run died (queued after a crash, or its lease

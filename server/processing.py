@@ -257,21 +257,10 @@ class Processor:
         return run
 
     def run_claimed(
-        self,
-        capture_pk: str,
-        run: str,
-        inputs: CaptureInputs,
-        decode_ms: float,
-        settle: Settle | None = None,
-        ingested: Callable[[], bool] | None = None,
-    ) -> str | None:
-        """Run a capture claimed by `claim_new`, in the slot the caller holds (that of its decode).
-
-        ingested : when the capture's own commit may still be running beside the run: waits for
-        it, True once the capture is stored, False if a concurrent identical upload was stored
-        instead (the run then stores nothing and returns None); its error, if the commit
-        failed, is raised as it is, not stored as the run's failure."""
-        return self._run(capture_pk, run, inputs, decode_ms, settle, ingested)
+        self, capture_pk: str, run: str, inputs: CaptureInputs, decode_ms: float, settle: Settle | None = None
+    ) -> str:
+        """Run a capture claimed by `claim_new`, in the slot the caller holds (that of its decode)."""
+        return self._run(capture_pk, run, inputs, decode_ms, settle)
 
     def _run_id(self) -> str:
         return f"{self.holder}/{uuid.uuid4().hex[:12]}"
@@ -287,12 +276,10 @@ class Processor:
         inputs: CaptureInputs | None,
         decode_ms: float | None,
         settle: Settle | None = None,
-        ingested: Callable[[], bool] | None = None,
-    ) -> str | None:
+    ) -> str:
         timings: dict[str, float] = {} if decode_ms is None else {"decode": decode_ms}
         with self._heartbeat(capture_pk, run):
-            output, failure = None, None
-            try:  # any failure: the capture is kept, with why, once it is stored itself
+            try:
                 if inputs is None:
                     t0 = time.perf_counter()
                     with self.session_factory() as session:
@@ -306,33 +293,25 @@ class Processor:
                     output = self.pipeline(inputs)
                 inputs = None  # the arrays may go before the result is encoded
                 timings.update(output.timings_ms)
-            except Exception as exc:
-                failure = exc
-            if ingested is not None and not ingested():
-                return None
-            if failure is None:
-                try:
-                    if not self._store_success(capture_pk, run, output, writes, timings, settle):
-                        return self._status(capture_pk)
-                    log.info(
-                        "capture %s done: %d items, %s",
-                        capture_pk,
-                        len(output.items),
-                        ", ".join(f"{k} {v:.0f} ms" for k, v in timings.items()),
-                    )
-                    return "done"
-                except Exception as exc:
-                    failure = exc
-            # Any failure: keep the capture, record why.
-            if isinstance(failure, FoodvolError):
-                code, message = failure.code, failure.message
-                log.warning("capture %s failed: %s: %s", capture_pk, code, message)
-            else:
-                code, message = "internal_error", f"{type(failure).__name__}: {failure}"
-                log.error("capture %s failed with an unexpected error", capture_pk, exc_info=failure)
-            if not self._store_failure(capture_pk, run, code, message, timings, settle):
-                return self._status(capture_pk)
-            return "failed"
+                if not self._store_success(capture_pk, run, output, writes, timings, settle):
+                    return self._status(capture_pk)
+                log.info(
+                    "capture %s done: %d items, %s",
+                    capture_pk,
+                    len(output.items),
+                    ", ".join(f"{k} {v:.0f} ms" for k, v in timings.items()),
+                )
+                return "done"
+            except Exception as exc:  # any failure: keep the capture, record why
+                if isinstance(exc, FoodvolError):
+                    code, message = exc.code, exc.message
+                    log.warning("capture %s failed: %s: %s", capture_pk, code, message)
+                else:
+                    code, message = "internal_error", f"{type(exc).__name__}: {exc}"
+                    log.exception("capture %s failed with an unexpected error", capture_pk)
+                if not self._store_failure(capture_pk, run, code, message, timings, settle):
+                    return self._status(capture_pk)
+                return "failed"
 
     def _lease_ended(self, now: datetime):
         return and_(Capture.status == "processing", or_(Capture.lease_until.is_(None), Capture.lease_until < now))

@@ -217,20 +217,16 @@ def _submit_here(api, ids, cap):
     state = api.app.state
     principal = Principal(token_id="t", role="device", study_id=ids["study"], device_id=ids["device"])
     upload = CaptureUpload(json.dumps(cap.metadata), _parts(cap))
-    commits, wrote, me = [], {}, threading.get_ident()
-
-    def mine() -> bool:
-        # This thread's, and the capture's own commit that runs beside its measurement; not the
-        # maintenance loop's.
-        return threading.get_ident() == me or threading.current_thread().name.startswith("ingest-commit")
+    commits, wrote, me = [], [False], threading.get_ident()
 
     def on_execute(conn, cursor, statement, parameters, context, executemany):
-        if mine() and cursor.rowcount > 0 and statement.split(None, 1)[0].upper() in DML:
-            wrote[threading.get_ident()] = True
+        if threading.get_ident() == me and cursor.rowcount > 0 and statement.split(None, 1)[0].upper() in DML:
+            wrote[0] = True
 
     def on_commit(conn):
-        if mine():
-            commits.append((waits_for_disk(conn), wrote.pop(threading.get_ident(), False)))
+        if threading.get_ident() == me:  # not the maintenance loop's commits
+            commits.append((waits_for_disk(conn), wrote[0]))
+            wrote[0] = False
 
     event.listen(state.engine, "after_cursor_execute", on_execute)
     event.listen(state.engine, "commit", on_commit)
@@ -259,19 +255,17 @@ def test_the_answer_is_what_its_commit_stored(api, ids):
     # answer is that, not the result that never committed.
     factory, me, commits = api.app.state.session_factory, threading.get_ident(), []
 
-    def fail_the_first(session):
-        # The ingest's commit runs on its own thread, beside the measurement: this thread's
-        # first is the result's.
+    def fail_the_second(session):
         if threading.get_ident() == me:
             commits.append(session)
-            if len(commits) == 1:
+            if len(commits) == 2:  # the first is the ingest's
                 raise OSError("No space left on device")
 
-    event.listen(factory, "before_commit", fail_the_first)
+    event.listen(factory, "before_commit", fail_the_second)
     try:
         answer, _ = _submit_here(api, ids, capture_for(ids, seed=342))
     finally:
-        event.remove(factory, "before_commit", fail_the_first)
+        event.remove(factory, "before_commit", fail_the_second)
     assert answer.status == 201 and answer.body["status"] == "failed", answer.body
     with factory() as s:
         stored = s.get(Capture, answer.capture_pk)
@@ -279,8 +273,8 @@ def test_the_answer_is_what_its_commit_stored(api, ids):
 
 
 def test_identical_inline_posts_at_once_store_one_capture_and_one_result(api, ids):
-    # Each ingest's rows commit beside its run: the runs of the posts that lose the race on
-    # (device_id, capture_id) store nothing, and every answer names the one capture.
+    # The posts that lose the race on (device_id, capture_id) are answered as retries of the
+    # one capture, and it is run once.
     state = api.app.state
     processor = Processor(
         state.session_factory, state.blobs, state.processor.pipeline, state.settings.limits, max_runs=4
@@ -306,13 +300,14 @@ def test_identical_inline_posts_at_once_store_one_capture_and_one_result(api, id
 
 
 def test_a_capture_whose_commit_fails_stores_nothing_and_says_so(api, ids):
-    # The commit that runs beside the measurement fails: the error is the answer, and neither
-    # the capture nor a result of its run is stored.
-    factory = api.app.state.session_factory
+    # The ingest's commit fails: the error is the answer, and nothing is run or stored.
+    factory, me, commits = api.app.state.session_factory, threading.get_ident(), []
 
     def fail_the_ingest(session):
-        if threading.current_thread().name.startswith("ingest-commit"):
-            raise OSError("No space left on device")
+        if threading.get_ident() == me:
+            commits.append(session)
+            if len(commits) == 1:
+                raise OSError("No space left on device")
 
     event.listen(factory, "before_commit", fail_the_ingest)
     try:
