@@ -79,8 +79,13 @@ def area_fractions(mask: np.ndarray, depth: Intrinsics, rgb: Intrinsics) -> np.n
         return out
     cols = np.flatnonzero(m.any(axis=0))
     y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
-    sat = np.zeros((y1 - y0 + 1, x1 - x0 + 1))
-    sat[1:, 1:] = np.cumsum(np.cumsum(m[y0:y1, x0:x1].astype(np.float64), axis=0), axis=1)
+    box = m[y0:y1, x0:x1]
+    if box.dtype == bool and box.size < 2**31:  # a count: exact, and twice as fast, in 32-bit integers
+        sat = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.int32)
+        sat[1:, 1:] = np.cumsum(np.cumsum(box, axis=0, dtype=np.int32), axis=1, dtype=np.int32)
+    else:
+        sat = np.zeros((y1 - y0 + 1, x1 - x0 + 1))
+        sat[1:, 1:] = np.cumsum(np.cumsum(box.astype(np.float64), axis=0), axis=1)
     # Depth pixels whose footprint can meet the box [x0 - 1/2, x1 - 1/2] x [y0 - 1/2, y1 - 1/2].
     ua, va = rgb_to_depth(depth, rgb, x0 - 0.5, y0 - 0.5)
     ub, vb = rgb_to_depth(depth, rgb, x1 - 0.5, y1 - 0.5)

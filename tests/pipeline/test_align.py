@@ -99,3 +99,14 @@ def test_share_outside_depth_matches_mapping_every_pixel():
         ud, vd = rgb_to_depth(depth, rgb, u.astype(np.float64), v.astype(np.float64))
         beside = (ud < -0.5) | (ud > depth.width - 0.5) | (vd < -0.5) | (vd > depth.height - 0.5)
         assert share_outside_depth(mask, depth, rgb) == beside.sum() / len(u)
+
+
+def test_a_boolean_mask_gives_the_same_fractions_as_its_float_copy():
+    # bool masks are summed in integers, float masks in float64: both are exact counts
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        mask = np.zeros((RGB.height, RGB.width), bool)
+        y, x = int(rng.integers(0, RGB.height)), int(rng.integers(0, RGB.width))
+        mask[y : y + int(rng.integers(1, RGB.height)), x : x + int(rng.integers(1, RGB.width))] = True
+        mask &= rng.random(mask.shape) < rng.uniform(0.3, 1.0)
+        assert np.array_equal(area_fractions(mask, DEPTH, RGB), area_fractions(mask.astype(np.float64), DEPTH, RGB))
