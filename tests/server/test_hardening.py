@@ -300,7 +300,8 @@ def test_identical_inline_posts_at_once_store_one_capture_and_one_result(api, id
 
 
 def test_a_capture_whose_commit_fails_stores_nothing_and_says_so(api, ids):
-    # The ingest's commit fails: the error is the answer, and nothing is run or stored.
+    # The ingest's commit fails: the error is the answer, and no row is stored and nothing run (the
+    # blobs written before it are orphans, left to the sweep).
     factory, me, commits = api.app.state.session_factory, threading.get_ident(), []
 
     def fail_the_ingest(session):

@@ -1,5 +1,5 @@
-"""ingest_capture writes the blobs while it makes the rows: the rows still commit only once every
-blob is stored, and not at all when a write fails."""
+"""ingest_capture writes the blobs first, then the rows: the rows commit only once every blob is
+stored, and not at all when a write fails."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def test_the_rows_commit_only_once_every_blob_is_stored(api, ids, tmp_path):
 
     class Slow(LocalBlobStore):
         def put(self, data: bytes) -> str:
-            # 0.3 s: far longer than making and committing the rows, were the commit not waiting
+            # 0.3 s: far longer than making and committing the rows, were they not waiting
             time.sleep(0.3)
             seen_at_put.append(_captures(api, ids))
             return super().put(data)
