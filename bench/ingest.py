@@ -42,9 +42,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(data_dir: Path, port: int, env: dict) -> subprocess.Popen:
+def start_server(data_dir: Path, port: int, env: dict, cwd: Path | None = None) -> subprocess.Popen:
     exe = Path(sys.executable).with_name("foodvol")
-    proc = subprocess.Popen([str(exe), "serve", "--port", str(port), "--log-level", "warning"], env=env)
+    proc = subprocess.Popen([str(exe), "serve", "--port", str(port), "--log-level", "warning"], env=env, cwd=cwd)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -58,6 +58,19 @@ def start_server(data_dir: Path, port: int, env: dict) -> subprocess.Popen:
     raise SystemExit("foodvol serve did not answer /v1/health within 120 s")
 
 
+def device_token(env: dict, cwd: Path | None = None) -> str:
+    """A device token of the bench's phone, made in the data dir `env` names."""
+    exe = Path(sys.executable).with_name("foodvol")
+    return subprocess.run(
+        [str(exe), "token", "create", "--role", "device", "--device", "bench-phone", "--study", "bench"],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+    ).stdout.strip()
+
+
 def run_server(captures: list, warmup, env: dict, concurrency: int) -> dict:
     """POST `captures` to a fresh `foodvol serve` (after one warm-up capture): latencies in ms,
     the server's stage timings, the response statuses, the wall time and the measured items."""
@@ -65,14 +78,7 @@ def run_server(captures: list, warmup, env: dict, concurrency: int) -> dict:
 
     data_dir = Path(tempfile.mkdtemp(prefix="foodvol-bench-ingest-"))
     env = {**env, "FOODVOL_DATA_DIR": str(data_dir)}
-    exe = Path(sys.executable).with_name("foodvol")
-    device = subprocess.run(
-        [str(exe), "token", "create", "--role", "device", "--device", "bench-phone", "--study", "bench"],
-        env=env,
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
+    device = device_token(env)
     port = free_port()
     proc = start_server(data_dir, port, env)
     out = {"latencies": [], "stages": {}, "statuses": {}, "items": [], "outside": []}
