@@ -1,6 +1,6 @@
 """Latency of two checkouts side by side: the same captures through both, interleaved.
 
-    python -m bench.ingest_pair /path/to/other/checkout [--n 80] [--seed 0]
+    python -m bench.ingest_pair /path/to/other/checkout [--n 80] [--seed 0] [--record]
 
 On a shared machine two bench.ingest runs minutes apart differ by more than most changes do.
 Here each checkout runs its own `foodvol serve` (embedded default, segmenter on, a fresh data
@@ -26,10 +26,12 @@ import numpy as np
 
 from bench.ingest import device_token, free_port, percentile, start_server
 from bench.machine import describe
+from bench.results_doc import records
 
 HERE = Path(__file__).resolve().parents[1]
 
 
+@records("ingest_pair")
 def main(argv: list[str] | None = None) -> int:
     from client_sim.client import post_capture
     from client_sim.generate import make_capture
