@@ -173,3 +173,5 @@ class FoodLabel(Base):
     fdc_id: Mapped[int | None] = mapped_column(Integer)
     is_default: Mapped[bool] = mapped_column(Boolean, default=True)
     updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # Raised by the database on every change: caches compare its sum, which no writer's clock moves.
+    revision: Mapped[int] = mapped_column(Integer, default=0, server_default="0")

@@ -10,8 +10,9 @@ When several releases hold the same food (SR28 and an FDC download), the one loa
 wins. A label without a row in food_label falls back to core.food_classes.DEFAULT_FOODS.
 
 resolve() and version() answer from a cache while the tables they read are unchanged: an
-import (by this process or another) adds a release row with a new loaded_at, and a label change
-stamps its row's updated_at, so one small query per call tells whether the cache still holds.
+import (by this process or another) adds a release row (a new id from the database, and a new
+loaded_at), and a label change raises its row's revision in the database, so one small query per
+call tells whether the cache still holds, whatever the writers' clocks say.
 """
 
 from __future__ import annotations
@@ -52,12 +53,14 @@ MAX_CACHED_LOOKUPS = 4096
 SessionFactory = Callable[[], AbstractContextManager[Session]]
 
 
-# What changes whenever a release is loaded or replaced, or a label is set.
+# What changes whenever a release is loaded or replaced, or a label is set. Labels are never
+# deleted, so the sum of their revisions only grows.
 _GENERATION = select(
     select(func.count(NutrientRelease.id)).scalar_subquery(),
+    select(func.max(NutrientRelease.id)).scalar_subquery(),
     select(func.max(NutrientRelease.loaded_at)).scalar_subquery(),
     select(func.count()).select_from(FoodLabel).scalar_subquery(),
-    select(func.max(FoodLabel.updated_at)).scalar_subquery(),
+    select(func.coalesce(func.sum(FoodLabel.revision), 0)).scalar_subquery(),
 )
 
 
@@ -231,8 +234,11 @@ class FoodRepository:
                 )
             row = s.get(FoodLabel, name)
             if row is None:
-                row = FoodLabel(label=name)
+                row = FoodLabel(label=name, revision=1)
                 s.add(row)
+            else:
+                # in the database, so two hosts changing one label at once raise it twice
+                row.revision = FoodLabel.revision + 1
             row.ndb_number, row.fdc_id, row.is_default, row.updated_at = ndb, fdc_id, False, utcnow()
             s.commit()
             return self._label_out(s, name, row)

@@ -1,5 +1,6 @@
 """The nutrient revisions (0001 creates the tables and the search index, 0005 gives food_density a
-row per kind of measured volume) build exactly the tables of nutrient_db/models.py."""
+row per kind of measured volume, 0011 gives food_label its revision) build exactly the tables of
+nutrient_db/models.py."""
 
 from __future__ import annotations
 
@@ -49,6 +50,7 @@ def _diff_from_models(engine) -> list:
 
 def _check(engine) -> None:
     first, kinds = _revision("0001_nutrients.py"), _revision("0005_density_kinds.py")
+    label_revision = _revision("0011_label_revision.py")
     assert first.revision == "0001" and first.down_revision is None
     assert kinds.revision == "0005" and kinds.down_revision in ("0003", "0004")
     _run(engine, first.upgrade)
@@ -70,6 +72,7 @@ def _check(engine) -> None:
             )
         )
     _run(engine, kinds.upgrade)
+    _run(engine, label_revision.upgrade)
     assert _diff_from_models(engine) == []
     with engine.begin() as conn:
         rows = conn.execute(text("SELECT food_id, kind, density_g_per_ml, source FROM food_density")).all()

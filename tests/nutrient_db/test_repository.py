@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
+
 import pytest
 from sqlalchemy import update
 
@@ -134,6 +136,20 @@ def test_cached_lookups_follow_changes_made_by_another_process(bundle_repo):
             s.execute(update(NutrientRelease).values(version=version, loaded_at=utcnow()))
             s.commit()
     assert bundle_repo.version() == version
+
+
+def test_a_label_changed_on_a_host_whose_clock_is_behind_still_empties_the_cache(bundle_repo, monkeypatch):
+    other = FoodRepository(bundle_repo._session_factory)
+    assert bundle_repo.resolve("rice", None, None).ndb_number == "20045"  # now cached
+    behind = datetime(2001, 1, 1, tzinfo=UTC)
+    monkeypatch.setattr("nutrient_db.repository.utcnow", lambda: behind)
+    try:
+        other.set_label("rice", "20044")
+        assert bundle_repo.resolve("rice", None, None).ndb_number == "20044"
+        other.set_label("rice", "20045")
+        assert bundle_repo.resolve("rice", None, None).ndb_number == "20045"
+    finally:
+        other.set_label("rice", "20045")
 
 
 def test_the_lookup_cache_is_bounded(bundle_repo, monkeypatch):
