@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
 
-from sqlalchemy import Connection, delete, func, insert, select
+from sqlalchemy import Connection, delete, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from tqdm import tqdm
 
@@ -173,16 +173,17 @@ def bulk_insert(
 def begin_release(
     conn: Connection, *, name: str, version: str, source: str, source_path: str | None, source_sha256: str | None
 ) -> int:
-    """Delete any release called `name` (and its foods), then record the new one; its id."""
+    """Record the new release called `name`, delete any old one (and its foods); the new id.
+
+    The new row is inserted while the old one still exists, so its id is higher than every id
+    before it on SQLite too (which hands the highest rowid out again once its row is deleted):
+    the lookup cache (nutrient_db.repository) sees a replaced release by its id, whatever the
+    clock of the host that replaced it."""
     old = conn.execute(select(NutrientRelease.id).where(NutrientRelease.name == name)).scalar_one_or_none()
     if old is not None:
-        foods = select(Food.id).where(Food.release_id == old).scalar_subquery()
-        for table in (FoodDensity, FoodNutrient, FoodPortion):
-            conn.execute(delete(table).where(table.food_id.in_(foods)))
-        conn.execute(delete(Food).where(Food.release_id == old))
-        conn.execute(delete(NutrientRelease).where(NutrientRelease.id == old))
-        log.info("replacing release %r", name)
-    return conn.execute(
+        # out of the way of the unique name until it is deleted below
+        conn.execute(update(NutrientRelease).where(NutrientRelease.id == old).values(name=f"(being replaced) {old}"))
+    new = conn.execute(
         insert(NutrientRelease)
         .values(
             name=name,
@@ -194,6 +195,14 @@ def begin_release(
         )
         .returning(NutrientRelease.id)
     ).scalar_one()
+    if old is not None:
+        foods = select(Food.id).where(Food.release_id == old).scalar_subquery()
+        for table in (FoodDensity, FoodNutrient, FoodPortion):
+            conn.execute(delete(table).where(table.food_id.in_(foods)))
+        conn.execute(delete(Food).where(Food.release_id == old))
+        conn.execute(delete(NutrientRelease).where(NutrientRelease.id == old))
+        log.info("replacing release %r", name)
+    return new
 
 
 def finish_release(conn: Connection, release_id: int) -> tuple[int, int, int]:

@@ -152,6 +152,35 @@ def test_a_label_changed_on_a_host_whose_clock_is_behind_still_empties_the_cache
         other.set_label("rice", "20045")
 
 
+def test_a_release_replaced_on_a_host_whose_clock_is_behind_still_empties_the_cache(bundle_repo, monkeypatch):
+    # A second release, loaded by a host whose clock is behind: the bundle's loaded_at stays the
+    # newest, so only the replaced release's id can tell the cache that it changed. SQLite hands
+    # the highest rowid out again once its row is deleted unless the new row exists first.
+    from sqlalchemy import delete
+
+    from nutrient_db.loading import begin_release
+
+    monkeypatch.setattr("nutrient_db.loading.utcnow", lambda: datetime(2001, 1, 1, tzinfo=UTC))
+    engine = bundle_repo._session_factory.kw["bind"]
+
+    def load(version: str) -> int:
+        with engine.begin() as conn:
+            return begin_release(
+                conn, name="behind", version=version, source="fdc", source_path=None, source_sha256=None
+            )
+
+    first = load("v1")
+    try:
+        assert bundle_repo.version().endswith("; v1")  # now cached
+        second = load("v2")
+        assert second > first
+        assert bundle_repo.version().endswith("; v2")
+    finally:
+        with engine.begin() as conn:
+            conn.execute(delete(NutrientRelease).where(NutrientRelease.name == "behind"))
+    assert ";" not in bundle_repo.version()
+
+
 def test_the_lookup_cache_is_bounded(bundle_repo, monkeypatch):
     import nutrient_db.repository as repository
 
