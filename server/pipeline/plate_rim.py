@@ -269,8 +269,12 @@ def _rectified(
     Hm = rgb.matrix @ np.column_stack([e1 * res_m, e2 * res_m, origin + a0 * e1 + b0 * e2])
     inverse = cv2.WARP_INVERSE_MAP
     rect = cv2.warpPerspective(lab, Hm, (n_px, n_px), flags=cv2.INTER_LINEAR | inverse).astype(np.float32)
-    inside = cv2.warpPerspective(np.ones(lab.shape[:2], np.uint8), Hm, (n_px, n_px), flags=cv2.INTER_NEAREST | inverse)
-    food = cv2.warpPerspective(np.asarray(exclude, np.uint8), Hm, (n_px, n_px), flags=cv2.INTER_NEAREST | inverse)
+    # One nearest-neighbour warp tells both where the food is and where the image ends (the
+    # border value, 2, is neither food nor not).
+    warped = cv2.warpPerspective(
+        np.asarray(exclude, np.uint8), Hm, (n_px, n_px), flags=cv2.INTER_NEAREST | inverse, borderValue=2
+    )
+    inside, food = (warped != 2).astype(np.uint8), (warped == 1).astype(np.uint8)
     edge_px = 2 * int(np.ceil(0.002 / res_m)) + 1
     food_px = 2 * int(np.ceil(0.005 / res_m)) + 1
     seen = cv2.erode(inside, np.ones((edge_px, edge_px), np.uint8)) > 0

@@ -222,7 +222,7 @@ def run_pipeline(
                 # The items' own edges for the support measured around them; the plane and the
                 # plate's scale stay the reach's.
                 with timer("support"):
-                    support = support_off(fp.covered, plane=support.plane)
+                    support = support_off(fp.covered, fitted=support)
             volumes = []
             for k, item in enumerate(found.items):
                 with timer("items"):

@@ -144,7 +144,12 @@ def _distinct(normals: np.ndarray, offsets: np.ndarray, order: np.ndarray, thres
     cells = np.column_stack(
         [np.rint(normals[order, :2] / 0.05), np.rint(offsets[order] / max(threshold_m, 1e-6))]
     ).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
+    # One integer per cell (unit normals span at most 41 cells a component): a 1-D unique,
+    # much cheaper than a row-wise one, with the same first occurrences.
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    _, first = np.unique(key, return_index=True)
     return order[np.sort(first)[:k]]
 
 
@@ -347,7 +352,9 @@ def clipped_sd(resid_m: np.ndarray, start_m: float, rounds: int = 6) -> float:
         if len(inside) < 50:
             break
         sd = mad_sigma(inside)
-        band = max(3.0 * sd, start_m)
+        band, previous = max(3.0 * sd, start_m), band
+        if band == previous:  # a fixed point: every further round would repeat this one
+            break
     return sd
 
 
@@ -360,19 +367,22 @@ def fit_support(
     step_m: float,
     plate_fractions: np.ndarray | None = None,
     params: SupportParams = SupportParams(),
-    plane: Plane | None = None,
+    fitted: Support | None = None,
 ) -> Support:
     """The support stage.
 
     cond : the conditioned depth; depth : its intrinsics; covered : (h, w) bool, the depth
     pixels food may touch (the support starts gap_px beyond them); plate_fractions : (h, w) area fractions of the plate (or bowl) masks found, or
-    None; plane : the plane when it is fitted already (on support that kept further off the
-    food): only the support's masks and residuals are computed for `covered`.
+    None; fitted : the support fitted already on the same depth (on support that kept further
+    off the food): its plane and points are kept, and only the masks and residuals are computed
+    for `covered`.
     Raises DegenerateGeometry when no plane fits.
     """
-    rays = depth.rays()
-    points = rays * cond.depth_m[..., None]
-    points_s = rays * cond.smooth_m[..., None]
+    if fitted is None:
+        rays = depth.rays()
+        points, points_s = rays * cond.depth_m[..., None], rays * cond.smooth_m[..., None]
+    else:
+        rays, points, points_s = fitted.rays, fitted.points_m, fitted.points_smooth_m
     gap = ndimage.binary_dilation(covered, iterations=params.gap_px) if covered.any() else covered
     support = cond.valid & ~gap
     fit_on = support
@@ -382,7 +392,9 @@ def fit_support(
             fit_on = on_plate
     floor = max(params.step_floor * step_m, params.min_threshold_m)
     thr = max(params.inlier_sigmas * cond.noise_sigma_m, floor)
-    if plane is None:
+    if fitted is not None:
+        plane = fitted.plane
+    else:
         plane = fit_plane(
             points_s[fit_on],
             gravity=gravity,

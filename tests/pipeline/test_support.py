@@ -91,3 +91,34 @@ def test_the_table_beside_a_bowl_is_found_on_a_real_capture(seed):
     plane = fit_plane(points, threshold_m=0.004, rng=np.random.default_rng(seed))
     assert abs(plane.normal[2]) > 0.999  # within 2.6 degrees of the optical axis
     assert plane.offset_m == pytest.approx(0.409, abs=0.003)
+
+
+def test_distinct_candidates_are_the_first_of_each_cell():
+    """_distinct's one-integer cells pick the same candidates as a row-wise unique would."""
+    from server.pipeline.support import _distinct
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        n = int(rng.integers(1, 400))
+        normals = rng.normal(size=(n, 3))
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        offsets = rng.uniform(0.0, 1.5, n)
+        order = rng.permutation(n)
+        thr = float(rng.choice([1e-6, 0.001, 0.004]))
+        cells = np.column_stack([np.rint(normals[order, :2] / 0.05), np.rint(offsets[order] / thr)]).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        np.testing.assert_array_equal(_distinct(normals, offsets, order, thr, 8), order[np.sort(first)[:8]])
+
+
+def test_clipped_sd_stops_at_its_fixed_point_with_the_same_answer():
+    from core.robust import mad_sigma
+    from server.pipeline.support import clipped_sd
+
+    rng = np.random.default_rng(5)
+    r = np.concatenate([rng.normal(0, 0.0007, 3000), rng.normal(0.012, 0.001, 800)])
+    band, sd = 0.003, 0.0
+    for _ in range(6):  # every round, as before the early stop
+        inside = r[np.abs(r) < band]
+        sd = mad_sigma(inside)
+        band = max(3.0 * sd, 0.003)
+    assert clipped_sd(r, 0.003) == sd
