@@ -146,6 +146,23 @@ def _neighbour_median(depth_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(n > 0, 0.5 * (lo + hi), np.nan)
 
 
+def _range_weights(zp: np.ndarray, r: int, two_var: float) -> dict[tuple[int, int], np.ndarray]:
+    """Range weights exp(-(z[q + d] - z[q])^2 / two_var) on the padded depth, for the offsets d
+    of one half of the window (the other half's weight at a pixel is this one's at the
+    neighbour, so each exp is taken once). Zero where q + d leaves the padded image."""
+    H, W = zp.shape
+    half = {}
+    for dy in range(0, r + 1):
+        for dx in range(-r, r + 1):
+            if dy == 0 and dx <= 0:
+                continue
+            g = np.zeros((H, W))
+            x0, x1 = max(0, -dx), W - max(0, dx)
+            g[: H - dy, x0:x1] = np.exp(-((zp[dy:, x0 + dx : x1 + dx] - zp[: H - dy, x0:x1]) ** 2) / two_var)
+            half[dy, dx] = g
+    return half
+
+
 def masked_bilateral(
     depth_m: np.ndarray, valid: np.ndarray, sigma_space_px: float, sigma_range_m: float, radius_px: int = 2
 ) -> np.ndarray:
@@ -160,17 +177,26 @@ def masked_bilateral(
     z = np.where(valid, depth_m, 0.0)
     zp = np.pad(z, r)
     vp = np.pad(valid.astype(np.float64), r)
+    half = _range_weights(zp, r, 2.0 * sigma_range_m**2)
     num = np.zeros((h, w))
     den = np.zeros((h, w))
+    wgt = np.empty((h, w))
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             ws = np.exp(-(dx * dx + dy * dy) / (2.0 * sigma_space_px**2))
             zn = zp[r + dy : r + dy + h, r + dx : r + dx + w]
             vn = vp[r + dy : r + dy + h, r + dx : r + dx + w]
-            wr = np.exp(-((zn - z) ** 2) / (2.0 * sigma_range_m**2))
-            wgt = ws * wr * vn
-            num += wgt * zn
+            if (dy, dx) == (0, 0):
+                wr = np.ones((h, w))
+            elif (dy, dx) in half:
+                wr = half[dy, dx][r : r + h, r : r + w]
+            else:  # the neighbour's weight towards this pixel
+                wr = half[-dy, -dx][r + dy : r + dy + h, r + dx : r + dx + w]
+            np.multiply(wr, ws, out=wgt)
+            wgt *= vn
             den += wgt
+            wgt *= zn
+            num += wgt
     out = np.zeros((h, w))
     ok = valid & (den > 0)
     out[ok] = num[ok] / den[ok]

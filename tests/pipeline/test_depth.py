@@ -58,3 +58,24 @@ def test_stability_is_one_when_perfect_and_falls_with_each_factor():
     assert stability_score(0.5, 0.0, 0.0) == pytest.approx(0.5)
     assert stability_score(1.0, 0.005, 0.0) == pytest.approx(np.exp(-1))
     assert stability_score(1.0, 0.0, 1.0) == pytest.approx(0.5)
+
+
+def test_bilateral_equals_the_direct_sum_over_every_offset():
+    """Each range weight is computed once for a pair of pixels; the result is the plain
+    weighted mean over the window, bit for bit."""
+    rng = np.random.default_rng(8)
+    for radius in (1, 2, 3):
+        z = 0.3 + rng.normal(0, 0.002, (23, 31))
+        valid = rng.random(z.shape) > 0.2
+        zv = np.where(valid, z, 0.0)
+        zp, vp = np.pad(zv, radius), np.pad(valid.astype(np.float64), radius)
+        num, den = np.zeros(z.shape), np.zeros(z.shape)
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                zn = zp[radius + dy : radius + dy + z.shape[0], radius + dx : radius + dx + z.shape[1]]
+                vn = vp[radius + dy : radius + dy + z.shape[0], radius + dx : radius + dx + z.shape[1]]
+                wgt = np.exp(-(dx * dx + dy * dy) / 2.0) * np.exp(-((zn - zv) ** 2) / (2.0 * 0.003**2)) * vn
+                num += wgt * zn
+                den += wgt
+        want = np.where(valid & (den > 0), num / np.where(den > 0, den, 1.0), 0.0)
+        np.testing.assert_array_equal(masked_bilateral(z, valid, 1.0, 0.003, radius_px=radius), want)
