@@ -362,7 +362,8 @@ class OnnxSegmenter:
         )
         if target is not None and target != (h, w):
             image = cv2.resize(rgb, (target[1], target[0]), interpolation=cv2.INTER_AREA)
-        tensor = np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32) / 255.0
+        tensor = np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)
+        np.divide(tensor, np.float32(255.0), out=tensor)  # in place: one image-sized array less
         try:
             outputs = self._session.run(self._output_names, {self._input_name: tensor})
         except Exception as exc:
@@ -406,14 +407,19 @@ class OnnxSegmenter:
                 continue
             prob = masks[i]
             resized = prob.shape != (h, w)
+            y0, y1, x0, x1 = 0, h, 0, w
             if resized:  # a model that gives masks on a coarser grid (the shipped one) or at its fixed size
-                prob = upsample_probabilities(prob, (h, w), floor=min(self.mask_threshold, SEED_FLOOR))
-            mask = prob >= self.mask_threshold
-            area = int(np.count_nonzero(mask))
+                prob, (y0, y1, x0, x1) = _upsampled(prob, (h, w), floor=min(self.mask_threshold, SEED_FLOOR))
+            # Outside the upsampled window prob is 0, below a mask_threshold > 0 (which windows).
+            inner = prob[y0:y1, x0:x1] >= self.mask_threshold
+            area = int(np.count_nonzero(inner))
             if area < max(self.min_area_px, 1):
                 continue
+            mask = np.zeros((h, w), bool)
+            mask[y0:y1, x0:x1] = inner
             if resized:
-                box = mask_box(mask)
+                bx0, by0, bx1, by1 = mask_box(inner)
+                box = (bx0 + x0, by0 + y0, bx1 + x0, by1 + y0)
             else:
                 x0, y0, x1, y1 = (float(v) for v in boxes[i])
                 box = (min(max(x0, 0.0), w), min(max(y0, 0.0), h), min(max(x1, 0.0), w), min(max(y1, 0.0), h))
@@ -503,14 +509,21 @@ def upsample_probabilities(prob: np.ndarray, size: tuple[int, int], floor: float
     the cells near those of at least half the floor are resized (bilinear weights depend on
     the output pixel's offset within its cell, so a window aligned to cells gives the same
     values); every other output pixel mixes logits below the floor's and stays below it."""
+    return _upsampled(prob, size, floor)[0]
+
+
+def _upsampled(
+    prob: np.ndarray, size: tuple[int, int], floor: float = 0.0
+) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    """upsample_probabilities, and the window (y0, y1, x0, x1) of the output outside which it is 0."""
     h, w = prob.shape
     sy, sx = size[0] // h, size[1] // w
     if floor <= 0.0 or (sy * h, sx * w) != tuple(size):
-        return _sigmoid_resized(prob, size)
+        return _sigmoid_resized(prob, size), (0, size[0], 0, size[1])
     near = prob >= 0.5 * floor
     out = np.zeros(size, np.float32)
     if not near.any():
-        return out
+        return out, (0, 0, 0, 0)
     rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
     pad = 2  # cells; the window's outermost output cells (clamped at its edge) are dropped
     r0, r1 = max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad)
@@ -520,7 +533,7 @@ def upsample_probabilities(prob: np.ndarray, size: tuple[int, int], floor: float
     )
     y0, x0 = (r0 + (r0 > 0)) * sy, (c0 + (c0 > 0)) * sx
     out[y0 : y0 + up.shape[0], x0 : x0 + up.shape[1]] = up
-    return out
+    return out, (y0, y0 + up.shape[0], x0, x0 + up.shape[1])
 
 
 def _sigmoid_resized(
@@ -536,10 +549,11 @@ def _sigmoid_resized(
     logit = np.log(p / (1.0 - p))
     up = cv2.resize(logit, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
     top, bottom, left, right = crop
-    up = np.ascontiguousarray(
-        up[top * cell[0] : size[0] - bottom * cell[0], left * cell[1] : size[1] - right * cell[1]]
-    )
-    return 1.0 / (1.0 + cv2.exp(-up))
+    out = -up[top * cell[0] : size[0] - bottom * cell[0], left * cell[1] : size[1] - right * cell[1]]
+    # 1 / (1 + exp(-up)), in place on the one new array
+    cv2.exp(out, dst=out)
+    np.add(out, 1.0, out=out)
+    return np.divide(1.0, out, out=out)
 
 
 def _internal_size(text: str | None) -> tuple[int, int] | None:
@@ -591,22 +605,47 @@ def exclusive_masks_indexed(
     detections: Sequence[tuple[Detection, np.ndarray]], min_area_px: int = 1
 ) -> tuple[list[int], list[Detection]]:
     """exclusive_masks, also returning the input index of each detection kept."""
+    everything = list(range(len(detections))), [d for d, _ in detections]
     if len(detections) < 2:
-        return list(range(len(detections))), [d for d, _ in detections]
-    masks = np.stack([d.mask for d, _ in detections])
+        return everything
+    # Shared pixels lie where two masks' boxes meet: the owners are found on the box around those meetings.
+    meet = _box_of_overlaps([mask_box(d.mask) for d, _ in detections])
+    if meet is None:
+        return everything
+    x0, y0, x1, y1 = meet
+    masks = np.stack([d.mask[y0:y1, x0:x1] for d, _ in detections])
     shared = masks.sum(axis=0) > 1
     if not shared.any():
-        return list(range(len(detections))), [d for d, _ in detections]
-    probs = np.stack([p for _, p in detections])
+        return everything
+    probs = np.stack([p[y0:y1, x0:x1] for _, p in detections])
     owner = np.argmax(np.where(masks, probs, -np.inf), axis=0)
     kept, out = [], []
     for k, (d, _) in enumerate(detections):
-        m = d.mask & ~(shared & (owner != k))
-        area = np.count_nonzero(m)
-        if area >= max(min_area_px, 1):
+        lost = masks[k] & shared & (owner != k)
+        n_lost = np.count_nonzero(lost)
+        if np.count_nonzero(d.mask) - n_lost >= max(min_area_px, 1):
             kept.append(k)
-            out.append(dataclasses.replace(d, mask=m, box=mask_box(m)) if area != np.count_nonzero(d.mask) else d)
+            if n_lost:
+                m = d.mask.copy()
+                m[y0:y1, x0:x1] &= ~lost
+                d = dataclasses.replace(d, mask=m, box=mask_box(m))
+            out.append(d)
     return kept, out
+
+
+def _box_of_overlaps(boxes: Sequence[tuple[float, float, float, float]]) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) pixels enclosing where any two of the boxes (mask_box's) meet, or None."""
+    meets = []
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1 :]:
+            x0, y0, x1, y1 = max(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), min(a[3], b[3])
+            if x0 < x1 and y0 < y1:
+                meets.append((x0, y0, x1, y1))
+    if not meets:
+        return None
+    x0, y0, _, _ = np.min(meets, axis=0)
+    _, _, x1, y1 = np.max(meets, axis=0)
+    return int(x0), int(y0), int(x1), int(y1)
 
 
 def _group_scores(group: list[_Candidate]) -> dict[str, float]:
