@@ -15,6 +15,7 @@ the same field of view, which is wrong whenever they differ in aspect ratio.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from core.camera import Intrinsics
@@ -39,19 +40,21 @@ def rgb_to_depth(depth: Intrinsics, rgb: Intrinsics, u_r: np.ndarray, v_r: np.nd
 
 
 def _area_below(sat: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Mask area in [-1/2, x] x [-1/2, y] (RGB pixel units) from a summed-area table.
+    """Mask area in [-1/2, x] x [-1/2, y] (RGB pixel units) from a summed-area table, for every
+    pair of x : (n,) and y : (m,): (m, n) float64.
 
     sat : (H+1, W+1) with sat[j, i] = mask[:j, :i].sum(), i.e. the area below the pixel
     corner (i - 1/2, j - 1/2). Within one pixel the mask is constant, so the area is bilinear
-    in (x, y) there and bilinear interpolation of the table is exact.
+    in (x, y) there and bilinear interpolation of the table is exact. The grid is separable, so
+    the clipping and the weights are worked out once per column and once per row.
     """
     hp1, wp1 = sat.shape
     gx = np.clip(np.asarray(x) + 0.5, 0.0, wp1 - 1)
     gy = np.clip(np.asarray(y) + 0.5, 0.0, hp1 - 1)
     i0 = np.clip(np.floor(gx).astype(np.int64), 0, wp1 - 2)
-    j0 = np.clip(np.floor(gy).astype(np.int64), 0, hp1 - 2)
+    j0 = np.clip(np.floor(gy).astype(np.int64), 0, hp1 - 2)[:, None]
     tx = gx - i0
-    ty = gy - j0
+    ty = gy[:, None] - j0
     s00 = sat[j0, i0]
     s01 = sat[j0, i0 + 1]
     s10 = sat[j0 + 1, i0]
@@ -81,8 +84,7 @@ def area_fractions(mask: np.ndarray, depth: Intrinsics, rgb: Intrinsics) -> np.n
     y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
     box = m[y0:y1, x0:x1]
     if box.dtype == bool and box.size < 2**31:  # a count: exact, and twice as fast, in 32-bit integers
-        sat = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.int32)
-        sat[1:, 1:] = np.cumsum(np.cumsum(box, axis=0, dtype=np.int32), axis=1, dtype=np.int32)
+        sat = cv2.integral(box.view(np.uint8), sdepth=cv2.CV_32S)
     else:
         sat = np.zeros((y1 - y0 + 1, x1 - x0 + 1))
         sat[1:, 1:] = np.cumsum(np.cumsum(box.astype(np.float64), axis=0), axis=1)
@@ -97,10 +99,9 @@ def area_fractions(mask: np.ndarray, depth: Intrinsics, rgb: Intrinsics) -> np.n
     vd = np.arange(j0, j1, dtype=np.float64)
     u0, v0 = depth_to_rgb(depth, rgb, ud - 0.5, vd - 0.5)
     u1, v1 = depth_to_rgb(depth, rgb, ud + 0.5, vd + 0.5)
-    U0, V0 = np.meshgrid(u0 - x0, v0 - y0)
-    U1, V1 = np.meshgrid(u1 - x0, v1 - y0)
+    U0, V0, U1, V1 = u0 - x0, v0 - y0, u1 - x0, v1 - y0
     area = _area_below(sat, U1, V1) - _area_below(sat, U0, V1) - _area_below(sat, U1, V0) + _area_below(sat, U0, V0)
-    full = (U1 - U0) * (V1 - V0)
+    full = (U1 - U0) * (V1 - V0)[:, None]
     out[j0:j1, i0:i1] = np.clip(area / full, 0.0, 1.0)
     return out
 
@@ -108,7 +109,7 @@ def area_fractions(mask: np.ndarray, depth: Intrinsics, rgb: Intrinsics) -> np.n
 def share_outside_depth(mask: np.ndarray, depth: Intrinsics, rgb: Intrinsics) -> float:
     """Fraction of the mask's RGB pixels whose ray falls outside the depth image."""
     m = np.asarray(mask, dtype=bool)
-    n = int(m.sum())
+    n = np.count_nonzero(m)
     if n == 0:
         return 0.0
     # A pixel's column alone says whether its ray is beside the depth image, and its row whether
@@ -118,5 +119,5 @@ def share_outside_depth(mask: np.ndarray, depth: Intrinsics, rgb: Intrinsics) ->
     rows = np.flatnonzero((vd >= -0.5) & (vd <= depth.height - 0.5))
     if len(cols) == 0 or len(rows) == 0:
         return 1.0
-    inside = int(m[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1].sum())
+    inside = np.count_nonzero(m[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1])
     return float(n - inside) / n
