@@ -64,16 +64,23 @@ def item_footprints(
     total = fractions.sum(0)
     covered = total > 0
     weights = np.zeros_like(fractions)
-    weights[:, covered] = fractions[:, covered] / total[covered]
+    np.divide(fractions, total, out=weights, where=covered)
     best = np.argmax(fractions, axis=0)
     labels = np.where(fractions.max(0) >= 0.5, best + 1, 0)
     relief = covered
-    if covered.any():
-        dist, (iy, ix) = ndimage.distance_transform_edt(~covered, return_indices=True)
-        ring = ~covered & (dist <= params.ring_px)
-        nearest = best[iy, ix]
+    rows, cols = np.flatnonzero(covered.any(axis=1)), np.flatnonzero(covered.any(axis=0))
+    if len(rows):
+        # The ring lies within ring_px of the covered pixels: found on their box grown by it.
+        reach = int(np.ceil(params.ring_px))
+        y0, y1 = max(rows[0] - reach, 0), min(rows[-1] + 1 + reach, h)
+        x0, x1 = max(cols[0] - reach, 0), min(cols[-1] + 1 + reach, w)
+        box = np.s_[y0:y1, x0:x1]
+        dist, (iy, ix) = ndimage.distance_transform_edt(~covered[box], return_indices=True)
+        ring = np.zeros((h, w), bool)
+        ring[box] = ~covered[box] & (dist <= params.ring_px)
+        nearest = best[box][iy, ix]
         for k in range(K):
-            weights[k][ring & (nearest == k)] = 1.0
+            weights[k][box][ring[box] & (nearest == k)] = 1.0
         relief = covered | ring
     outside = np.array([share_outside_depth(m, depth, rgb) for m in masks])
     return Footprints(fractions, labels, weights, covered, relief, outside, params.ring_px)
