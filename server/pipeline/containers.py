@@ -165,11 +165,14 @@ def regularise_outline(mask: np.ndarray, min_ellipse_iou: float = 0.9) -> np.nda
     x0, x1 = max(0, xs[0] - 3), min(mask.shape[1], xs[-1] + 4)
     box = mask[y0:y1, x0:x1].astype(np.uint8)
     opened = cv2.morphologyEx(box, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(opened if opened.any() else box)
+    # The labels alone (with statistics the labelling takes twice as long); one part is the largest.
+    n, lab = cv2.connectedComponents(opened if opened.any() else box)
     if n > 1:
+        largest = 1 if n == 2 else 1 + int(np.argmax(np.bincount(lab.ravel(), minlength=n)[1:]))
         mask = np.zeros_like(mask)
-        mask[y0:y1, x0:x1] = lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    hull_pts = hull_points(mask)
+        mask[y0:y1, x0:x1] = lab == largest
+    # the box holds the mask with a margin of zeros (or the image's edge): the same outline
+    hull_pts = hull_points(mask[y0:y1, x0:x1]) + np.array([x0, y0], np.int32)
     hull = np.zeros(mask.shape, np.uint8)
     cv2.fillConvexPoly(hull, hull_pts, 1)
     hull = hull.astype(bool)

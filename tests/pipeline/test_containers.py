@@ -57,6 +57,15 @@ def test_regularise_outline_fills_the_food_and_keeps_squares_square():
     assert np.array_equal(out, square)  # a square's hull is the square (an ellipse explains it less well)
 
 
+def test_regularise_outline_keeps_the_largest_part_the_first_of_equal_ones():
+    mask = np.zeros((60, 80), bool)
+    mask[10:40, 5:30] = True  # 750 pixels
+    mask[10:40, 45:70] = True  # as many, later in raster order
+    mask[50:58, 5:70] = True  # fewer
+    out = regularise_outline(mask)
+    assert out[10:40, 5:30].all() and not out[:, 40:].any() and not out[50:].any()
+
+
 def test_fill_missing_references_adds_a_plate_only_around_food():
     shape = (480, 640)
     plate = Ellipse((320, 240), (300, 220), 0.0, 0.9)
