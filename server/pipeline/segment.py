@@ -574,11 +574,11 @@ def refine_edges(rgb: np.ndarray, prob: np.ndarray, iterations: int, margin_px: 
     background to learn the two colour models from.
     """
     h, w = prob.shape
-    ys, xs = np.nonzero(prob >= SEED_FLOOR)
-    if len(ys) == 0:
+    bx0, by0, bx1, by1 = (int(v) for v in mask_box(prob >= SEED_FLOOR))
+    if bx1 == 0:
         return None
-    y0, y1 = max(0, ys.min() - margin_px), min(h, ys.max() + margin_px + 1)
-    x0, x1 = max(0, xs.min() - margin_px), min(w, xs.max() + margin_px + 1)
+    y0, y1 = max(0, by0 - margin_px), min(h, by1 + margin_px)
+    x0, x1 = max(0, bx0 - margin_px), min(w, bx1 + margin_px)
     p = prob[y0:y1, x0:x1]
     seeds = np.full(p.shape, cv2.GC_BGD, np.uint8)
     seeds[p >= SEED_FLOOR] = cv2.GC_PR_BGD
