@@ -23,6 +23,7 @@ from core.camera import Intrinsics
 from server.pipeline.depth import ConditionedDepth
 from server.pipeline.footprint import Footprints
 from server.pipeline.support import Plane, Support, local_plane
+from server.pipeline.window import Window
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,7 @@ class HeightField:
     surface_m : (h, w) heights of the seen surface above `plane` (holes filled; NaN = unknown)
     height_m : (h, w) heights above the reference surface (NaN = unknown)
     reach_px : the reference is interpolated from up to this far from the item
+    window : where the heights are computed (they read nothing beyond it); NaN outside
     """
 
     plane: Plane
@@ -62,6 +64,7 @@ class HeightField:
     surface_m: np.ndarray
     height_m: np.ndarray
     reach_px: float
+    window: Window
     warnings: tuple[str, ...] = ()
 
 
@@ -188,38 +191,27 @@ def height_field(
 ) -> HeightField:
     """Heights of item k (its index in the footprints) above the surface it stands on."""
     warns: list[str] = []
-    labels_px = footprints.labels
-    item_px = labels_px == k + 1
+    item_px = footprints.labels == k + 1
     if not item_px.any():
         item_px = footprints.fractions[k] > 0
-    dist = ndimage.distance_transform_edt(~item_px)
-    others = (labels_px > 0) & ~item_px
+    own = footprints.weights[k]
     z_med = float(np.median(cond.depth_m[cond.valid]))
     ring_px = max(params.min_ring_px, params.local_ring_m * depth.fx / z_med)
-    lp = None
-    for widen in params.widen:
-        ring = support.mask & (dist <= widen * ring_px) & ~others
-        lp = local_plane(
-            support.points_smooth_m[ring],
-            support.plane,
-            threshold_m=support.threshold_m,
-            max_angle_deg=params.local_max_tilt_deg,
-            rng=rng,
-        )
-        if lp is not None:
-            break
+    lp = _local_plane(item_px, footprints.labels, support, ring_px, rng, params)
     plane = lp if lp is not None else support.plane
     if lp is None:
         warns.append("too little plate around the item: the global support plane is used")
 
-    z = np.where(cond.valid, plane.height(support.points_m), np.nan)
+    # Everything below reads at most `reach` beyond the item, and the fills one pixel more.
     reach = ring_px + params.reference_margin_px
-    near = dist <= reach
-    surface = _fill_holes(z, cond.valid, labels_px, footprints.fractions.sum(0), near)
-    plate_ok = support.mask & cond.valid & (np.abs(np.nan_to_num(z, nan=np.inf)) < support.plate_band_m)
+    win = Window.around(item_px | (own > 0), int(np.ceil(reach)) + 2)
+    item_w, labels_px, valid = win.crop(item_px), win.crop(footprints.labels), win.crop(cond.valid)
+    z = np.where(valid, plane.height(win.crop(support.points_m)), np.nan)
+    near = ndimage.distance_transform_edt(~item_w) <= reach
+    surface = _fill_holes(z, valid, labels_px, win.crop(footprints.fractions.sum(0)), near)
+    plate_ok = win.crop(support.mask) & valid & (np.abs(np.nan_to_num(z, nan=np.inf)) < support.plate_band_m)
     ref_h = fill_heights(np.where(plate_ok, z, 0.0), plate_ok, np.zeros_like(labels_px), where=near)
     ref_h = np.where(np.isfinite(ref_h), ref_h, 0.0)
-    own = footprints.weights[k]
     filled_share = float((~cond.valid & (own > 0)).sum() / max((own > 0).sum(), 1))
     if filled_share > params.filled_warning:
         warns.append(f"{filled_share:.0%} of the item's depth pixels were missing and filled from neighbours")
@@ -227,8 +219,37 @@ def height_field(
         plane=plane,
         item_px=item_px,
         own=own,
-        surface_m=surface,
-        height_m=surface - ref_h,
+        surface_m=win.paste(surface, np.nan),
+        height_m=win.paste(surface - ref_h, np.nan),
         reach_px=reach,
+        window=win,
         warnings=tuple(warns),
     )
+
+
+def _local_plane(
+    item_px: np.ndarray,
+    labels: np.ndarray,
+    support: Support,
+    ring_px: float,
+    rng: np.random.Generator,
+    params: HeightParams,
+) -> Plane | None:
+    """The plane of the support ring around the item (item_px : (h, w) bool), widened by
+    params.widen until one fits; None if none does. labels : (h, w) int, the items' labels
+    (the other items' pixels are not support)."""
+    win = Window.around(item_px, int(np.ceil(max(params.widen) * ring_px)))
+    item_w, points_w = win.crop(item_px), win.crop(support.points_smooth_m)
+    dist = ndimage.distance_transform_edt(~item_w)
+    off = win.crop(support.mask) & ~((win.crop(labels) > 0) & ~item_w)
+    for widen in params.widen:
+        lp = local_plane(
+            points_w[off & (dist <= widen * ring_px)],
+            support.plane,
+            threshold_m=support.threshold_m,
+            max_angle_deg=params.local_max_tilt_deg,
+            rng=rng,
+        )
+        if lp is not None:
+            return lp
+    return None

@@ -60,8 +60,8 @@ class IntegralParams:
 @dataclass(frozen=True)
 class Integral:
     """volume_px_m3, area_px_m2 : (h, w) each pixel's share of the triangles' volume and
-    plane-frame area; volume_m3 : the item's (weighted by its ownership of each pixel);
-    footprint_m2 : its plane-frame area; edge : (h, w) bool, the pixels of its edge band;
+    plane-frame area (0 outside the height field's window); volume_m3 : the item's (weighted
+    by its ownership of each pixel); footprint_m2 : its plane-frame area; edge : (h, w) bool, the pixels of its edge band;
     gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
     food (volume-weighted mean share); profile_read : the share was read from the depth (no
     label), not given by the class."""
@@ -305,15 +305,18 @@ def integrate(
     params: IntegralParams = IntegralParams(),
 ) -> Integral:
     """The integral stage for item k."""
-    item_px, height = field.item_px, field.height_m
-    frac = footprints.fractions[k]
+    # In the height field's window: the heights are unknown beyond it, so the triangles there
+    # hold nothing.
+    win = field.window
+    item_px, height, rays = win.crop(field.item_px), win.crop(field.height_m), win.crop(support.rays)
+    frac = win.crop(footprints.fractions[k])
     reach = footprints.ring_px
     boundary = (frac > 1e-3) & (frac < 1 - 1e-3)
     boundary |= (item_px ^ ndimage.binary_erosion(item_px)) | (item_px ^ ndimage.binary_dilation(item_px))
     walled = label in params.walled
     gap_fill = 0.0 if walled else params.rounded_gap_fill
     if label in params.spheres:
-        ray_c = support.rays[item_px].mean(axis=0)
+        ray_c = rays[item_px].mean(axis=0)
         cos_view = abs(ray_c @ field.plane.normal) / np.linalg.norm(ray_c)
         gap_fill = sphere_gap_fill(float(np.arccos(cos_view)))
     band = support.plate_band_m
@@ -331,27 +334,31 @@ def integrate(
         above = item_px & np.isfinite(height) & (height >= band)
     share = None
     if label is None or label == GENERIC_FOOD:  # "food": detected, not named, so no class shape either
-        ab = plane_points(field.surface_m, support.rays, field.plane)
-        share = edge_gap_share(height, ab, support.rays, field.plane, above)
-    vol_px, area_px, gap_px = pixel_volumes(
-        height,
-        support.rays,
-        field.plane,
-        boundary,
-        z_pos_m=field.surface_m,
-        gap_fill=gap_fill,
-        inside=above,
-        reach_px=reach,
-        gap_share=share,
+        ab = plane_points(win.crop(field.surface_m), rays, field.plane)
+        share = edge_gap_share(height, ab, rays, field.plane, above)
+    vol_px, area_px, gap_px = (
+        win.paste(a, 0.0)
+        for a in pixel_volumes(
+            height,
+            rays,
+            field.plane,
+            boundary,
+            z_pos_m=win.crop(field.surface_m),
+            gap_fill=gap_fill,
+            inside=above,
+            reach_px=reach,
+            gap_share=share,
+        )
     )
+    # The sums run over the whole image, in the order they always did.
     gap = float((field.own * gap_px).sum())
-    counted = gap_fill * gap if share is None else float((field.own * gap_px * share).sum())
+    counted = gap_fill * gap if share is None else float((field.own * gap_px * win.paste(share, 0.0)).sum())
     return Integral(
         volume_px_m3=vol_px,
         area_px_m2=area_px,
         volume_m3=float((field.own * vol_px).sum()),
-        footprint_m2=float((np.clip(frac, 0, 1) * area_px).sum()),
-        edge=boundary,
+        footprint_m2=float((np.clip(footprints.fractions[k], 0, 1) * area_px).sum()),
+        edge=win.paste(boundary, False),
         gap_m3=gap,
         gap_share_mean=counted / gap if gap > 0 else 0.0,
         profile_read=share is not None,
