@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import scipy.sparse.linalg  # noqa: F401 - registers sparse.linalg
 from scipy import linalg, ndimage, sparse
@@ -105,7 +106,7 @@ def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: 
     for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
         ny, nx = ys + dy, xs + dx
         inside = (ny >= 0) & (ny < hh) & (nx >= 0) & (nx < ww)
-        ny_c, nx_c = np.clip(ny, 0, hh - 1), np.clip(nx, 0, ww - 1)
+        ny_c, nx_c = np.minimum(np.maximum(ny, 0), hh - 1), np.minimum(np.maximum(nx, 0), ww - 1)
         same = inside & (R[ny_c, nx_c] == R[ys, xs])
         kn = same & K[ny_c, nx_c]
         un = same & (idx[ny_c, nx_c] >= 0)
@@ -118,9 +119,9 @@ def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: 
     comp = np.zeros((hh, ww), np.int64)
     n_comp = 0
     for r in np.unique(R[T]):
-        lab, k = ndimage.label(T & (R == r))
+        k, lab = cv2.connectedComponents((T & (R == r)).view(np.uint8), connectivity=4, ltype=cv2.CV_32S)
         comp[lab > 0] = lab[lab > 0] + n_comp
-        n_comp += k
+        n_comp += k - 1  # less the background
     comp_of = comp[ys, xs]
     has_src = np.bincount(comp_of, weights=touches.astype(np.float64), minlength=n_comp + 1) > 0
     solvable = has_src[comp_of]

@@ -61,8 +61,8 @@ class IntegralParams:
 class Integral:
     """volume_px_m3, area_px_m2 : (h, w) each pixel's share of the triangles' volume and
     plane-frame area (0 outside the height field's window); volume_m3 : the item's (weighted
-    by its ownership of each pixel); footprint_m2 : its plane-frame area; edge : (h, w) bool, the pixels of its edge band;
-    gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
+    by its ownership of each pixel); footprint_m2 : its plane-frame area; edge : (h, w) bool,
+    the pixels of its edge band; gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
     food (volume-weighted mean share); profile_read : the share was read from the depth (no
     label), not given by the class."""
 

@@ -484,7 +484,8 @@ def shape_prior(
         return Shaped(integral.volume_m3, 0.0, "height_integral")
     frac = footprints.fractions[k]
     # Interior points only: the sensor smooths heights within ~2 pixels of the edge.
-    inner = ndimage.distance_transform_edt(field.item_px) >= 2.5
+    win = field.window  # holds the item with room around it: the distances in it are the image's
+    inner = win.paste(ndimage.distance_transform_edt(win.crop(field.item_px)) >= 2.5, False)
     sel = inner & cond.valid
     if sel.sum() < MIN_POINTS:
         sel = (frac >= 0.999) & cond.valid
