@@ -202,8 +202,8 @@ def plane_points(z_pos_m: np.ndarray, rays: np.ndarray, plane: Plane) -> np.ndar
     origin, e1, e2 = plane.basis()
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (z_pos_m - plane.offset_m) / (rays @ plane.normal)
-    X = rays * t[..., None]
-    return np.stack([(X - origin) @ e1, (X - origin) @ e2], axis=-1)
+    X = rays * t[..., None] - origin
+    return np.stack([X @ e1, X @ e2], axis=-1)
 
 
 def _tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -243,8 +243,8 @@ def pixel_volumes(
     origin, e1, e2 = plane.basis()
     zp = z_m if z_pos_m is None else z_pos_m
     ab = plane_points(zp, rays, plane)
-    X0 = plane.intersect_rays(rays, 0.0)
-    ab0 = np.stack([(X0 - origin) @ e1, (X0 - origin) @ e2], axis=-1)
+    X0 = plane.intersect_rays(rays, 0.0) - origin
+    ab0 = np.stack([X0 @ e1, X0 @ e2], axis=-1)
 
     h, w = z_m.shape
     if inside is not None:
@@ -289,10 +289,11 @@ def pixel_volumes(
         v = np.where(ok, v, 0.0)
         a = np.where(ok, A, 0.0)
         g = np.where(ok, g, 0.0)
+        v, a, g = v / 3.0, a / 3.0, g / 3.0
         for s in sl:
-            vol[s] += v / 3.0
-            area[s] += a / 3.0
-            gap[s] += g / 3.0
+            vol[s] += v
+            area[s] += a
+            gap[s] += g
     return vol, area, gap
 
 
