@@ -125,13 +125,12 @@ def reference_noise(
     y0, x0 = ys.min(), xs.min()
     fh, fw = ys.max() - y0 + 1, xs.max() - x0 + 1
     pad = gap_px
-    kern = np.zeros((fh + 2 * pad, fw + 2 * pad), np.float32)
-    kern[ys - y0 + pad, xs - x0 + pad] = 1.0
+    kern = np.zeros((fh + 2 * pad, fw + 2 * pad), np.uint8)
+    kern[ys - y0 + pad, xs - x0 + pad] = 1
     kern = cv2.dilate(kern, np.ones((2 * pad + 1, 2 * pad + 1), np.uint8))
-    # Anchors where the footprint and its gap lie wholly on trusted plate.
-    fits = (
-        cv2.filter2D(ok.astype(np.float32), -1, kern, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT) >= kern.sum() - 0.5
-    )
+    # Anchors where the footprint and its gap lie wholly on trusted plate (the image's outside
+    # is not plate).
+    fits = cv2.erode(ok.astype(np.uint8), kern, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
     ay, ax = np.nonzero(fits)
     if len(ay) < min_probes:
         return float("nan")
@@ -157,6 +156,8 @@ def reference_noise(
         if not np.isfinite(fill[probe]).all():
             continue
         errs.append(float(np.sum(weights * (r - fill)) / np.sum(weights)))
+        if np.isnan(errs[-1]):  # the RMS is NaN whatever the other probes give
+            return float("nan")
     if len(errs) < min_probes:
         return float("nan")
     return float(np.sqrt(np.mean(np.square(errs))))
