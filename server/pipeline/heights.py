@@ -95,30 +95,35 @@ def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: 
     win = (slice(y0, y1), slice(x0, x1))
     T, K, R, Z = todo[win], known[win], region[win], z_m[win]
     hh, ww = T.shape
-    idx = -np.ones((hh, ww), dtype=np.int64)
     ys, xs = np.nonzero(T)
     n = len(ys)
-    idx[ys, xs] = np.arange(n)
+    # Flat indices into the window framed by a border of one pixel that is nobody's neighbour,
+    # so that the four neighbours of every unknown exist.
+    stride = ww + 2
+    at = (ys + 1) * stride + xs + 1
+    in_win = _framed(np.ones((hh, ww), bool), False)
+    known_f, region_f, z_f = _framed(K, False), _framed(R, 0), _framed(Z, 0)
+    idx = _framed(np.full((hh, ww), -1, np.int64), -1)
+    idx[at] = np.arange(n)
+    own_region = region_f[at]
     diag = np.zeros(n)
     rhs = np.zeros(n)
     touches = np.zeros(n, bool)
     pairs = []  # (i, j): j is the unknown right or lower neighbour of unknown i
-    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        ny, nx = ys + dy, xs + dx
-        inside = (ny >= 0) & (ny < hh) & (nx >= 0) & (nx < ww)
-        ny_c, nx_c = np.minimum(np.maximum(ny, 0), hh - 1), np.minimum(np.maximum(nx, 0), ww - 1)
-        same = inside & (R[ny_c, nx_c] == R[ys, xs])
-        kn = same & K[ny_c, nx_c]
-        un = same & (idx[ny_c, nx_c] >= 0)
+    for step in (-stride, stride, -1, 1):  # up, down, left, right
+        nb = at + step
+        same = in_win[nb] & (region_f[nb] == own_region)
+        kn = same & known_f[nb]
+        un = same & (idx[nb] >= 0)
         diag += kn | un
-        rhs[kn] += Z[ny_c[kn], nx_c[kn]]
+        rhs[kn] += z_f[nb[kn]]
         touches |= kn
-        if dy + dx > 0:
-            pairs.append((np.nonzero(un)[0], idx[ny_c[un], nx_c[un]]))
+        if step > 0:
+            pairs.append((np.nonzero(un)[0], idx[nb[un]]))
     # Components (same-region 4-connected unknowns) without any known neighbour stay NaN.
     comp = np.zeros((hh, ww), np.int64)
     n_comp = 0
-    for r in np.unique(R[T]):
+    for r in np.unique(own_region):
         k, lab = cv2.connectedComponents((T & (R == r)).view(np.uint8), connectivity=4, ltype=cv2.CV_32S)
         comp[lab > 0] = lab[lab > 0] + n_comp
         n_comp += k - 1  # less the background
@@ -151,6 +156,13 @@ def fill_heights(z_m: np.ndarray, known: np.ndarray, region: np.ndarray, where: 
             sol[solvable] = sparse.linalg.spsolve(A, b)
     out[y0 + ys, x0 + xs] = sol
     return out
+
+
+def _framed(a: np.ndarray, fill: float | bool) -> np.ndarray:
+    """(h, w) array -> its (h + 2) * (w + 2) values framed by a border of `fill`, flattened."""
+    out = np.full((a.shape[0] + 2, a.shape[1] + 2), fill, dtype=a.dtype)
+    out[1:-1, 1:-1] = a
+    return out.ravel()
 
 
 def _fill_holes(
