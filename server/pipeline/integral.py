@@ -41,6 +41,11 @@ from core.food_classes import GENERIC_FOOD
 from server.pipeline.footprint import Footprints
 from server.pipeline.heights import HeightField
 from server.pipeline.support import Plane, Support
+from server.pipeline.window import Window
+
+# How far beyond an item's pixels `integrate` reads, at least: the gaussian of edge_gap_share
+# (sigma 1.5, truncated at 4 sigma) and one pixel more.
+EDGE_READ_PX = 7
 
 
 @dataclass(frozen=True)
@@ -60,7 +65,7 @@ class IntegralParams:
 @dataclass(frozen=True)
 class Integral:
     """volume_px_m3, area_px_m2 : (h, w) each pixel's share of the triangles' volume and
-    plane-frame area (0 outside the height field's window); volume_m3 : the item's (weighted
+    plane-frame area (0 beyond EDGE_READ_PX of the item); volume_m3 : the item's (weighted
     by its ownership of each pixel); footprint_m2 : its plane-frame area; edge : (h, w) bool,
     the pixels of its edge band; gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
     food (volume-weighted mean share); profile_read : the share was read from the depth (no
@@ -306,12 +311,12 @@ def integrate(
     params: IntegralParams = IntegralParams(),
 ) -> Integral:
     """The integral stage for item k."""
-    # In the height field's window: the heights are unknown beyond it, so the triangles there
-    # hold nothing.
-    win = field.window
+    reach = footprints.ring_px
+    # In a window around the item: its triangles, its edge band and the smoothing that
+    # edge_gap_share reads the outline's direction from lie within it.
+    win = Window.around(field.item_px | (field.own > 0), max(EDGE_READ_PX, reach + 1))
     item_px, height, rays = win.crop(field.item_px), win.crop(field.height_m), win.crop(support.rays)
     frac = win.crop(footprints.fractions[k])
-    reach = footprints.ring_px
     boundary = (frac > 1e-3) & (frac < 1 - 1e-3)
     boundary |= (item_px ^ ndimage.binary_erosion(item_px)) | (item_px ^ ndimage.binary_dilation(item_px))
     walled = label in params.walled
