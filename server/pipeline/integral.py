@@ -41,6 +41,11 @@ from core.food_classes import GENERIC_FOOD
 from server.pipeline.footprint import Footprints
 from server.pipeline.heights import HeightField
 from server.pipeline.support import Plane, Support
+from server.pipeline.window import Window
+
+# How far beyond an item's pixels `integrate` reads, at least: the gaussian of edge_gap_share
+# (sigma 1.5, truncated at 4 sigma) and one pixel more.
+EDGE_READ_PX = 7
 
 
 @dataclass(frozen=True)
@@ -60,9 +65,9 @@ class IntegralParams:
 @dataclass(frozen=True)
 class Integral:
     """volume_px_m3, area_px_m2 : (h, w) each pixel's share of the triangles' volume and
-    plane-frame area; volume_m3 : the item's (weighted by its ownership of each pixel);
-    footprint_m2 : its plane-frame area; edge : (h, w) bool, the pixels of its edge band;
-    gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
+    plane-frame area (0 beyond EDGE_READ_PX of the item); volume_m3 : the item's (weighted
+    by its ownership of each pixel); footprint_m2 : its plane-frame area; edge : (h, w) bool,
+    the pixels of its edge band; gap_m3 : the whole occluded gap behind its edges, of which gap_share_mean is counted as
     food (volume-weighted mean share); profile_read : the share was read from the depth (no
     label), not given by the class."""
 
@@ -202,8 +207,8 @@ def plane_points(z_pos_m: np.ndarray, rays: np.ndarray, plane: Plane) -> np.ndar
     origin, e1, e2 = plane.basis()
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (z_pos_m - plane.offset_m) / (rays @ plane.normal)
-    X = rays * t[..., None]
-    return np.stack([(X - origin) @ e1, (X - origin) @ e2], axis=-1)
+    X = rays * t[..., None] - origin
+    return np.stack([X @ e1, X @ e2], axis=-1)
 
 
 def _tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -243,8 +248,8 @@ def pixel_volumes(
     origin, e1, e2 = plane.basis()
     zp = z_m if z_pos_m is None else z_pos_m
     ab = plane_points(zp, rays, plane)
-    X0 = plane.intersect_rays(rays, 0.0)
-    ab0 = np.stack([(X0 - origin) @ e1, (X0 - origin) @ e2], axis=-1)
+    X0 = plane.intersect_rays(rays, 0.0) - origin
+    ab0 = np.stack([X0 @ e1, X0 @ e2], axis=-1)
 
     h, w = z_m.shape
     if inside is not None:
@@ -289,10 +294,11 @@ def pixel_volumes(
         v = np.where(ok, v, 0.0)
         a = np.where(ok, A, 0.0)
         g = np.where(ok, g, 0.0)
+        v, a, g = v / 3.0, a / 3.0, g / 3.0
         for s in sl:
-            vol[s] += v / 3.0
-            area[s] += a / 3.0
-            gap[s] += g / 3.0
+            vol[s] += v
+            area[s] += a
+            gap[s] += g
     return vol, area, gap
 
 
@@ -305,15 +311,18 @@ def integrate(
     params: IntegralParams = IntegralParams(),
 ) -> Integral:
     """The integral stage for item k."""
-    item_px, height = field.item_px, field.height_m
-    frac = footprints.fractions[k]
     reach = footprints.ring_px
+    # In a window around the item: its triangles, its edge band and the smoothing that
+    # edge_gap_share reads the outline's direction from lie within it.
+    win = Window.around(field.item_px | (field.own > 0), max(EDGE_READ_PX, reach + 1))
+    item_px, height, rays = win.crop(field.item_px), win.crop(field.height_m), win.crop(support.rays)
+    frac = win.crop(footprints.fractions[k])
     boundary = (frac > 1e-3) & (frac < 1 - 1e-3)
     boundary |= (item_px ^ ndimage.binary_erosion(item_px)) | (item_px ^ ndimage.binary_dilation(item_px))
     walled = label in params.walled
     gap_fill = 0.0 if walled else params.rounded_gap_fill
     if label in params.spheres:
-        ray_c = support.rays[item_px].mean(axis=0)
+        ray_c = rays[item_px].mean(axis=0)
         cos_view = abs(ray_c @ field.plane.normal) / np.linalg.norm(ray_c)
         gap_fill = sphere_gap_fill(float(np.arccos(cos_view)))
     band = support.plate_band_m
@@ -331,27 +340,31 @@ def integrate(
         above = item_px & np.isfinite(height) & (height >= band)
     share = None
     if label is None or label == GENERIC_FOOD:  # "food": detected, not named, so no class shape either
-        ab = plane_points(field.surface_m, support.rays, field.plane)
-        share = edge_gap_share(height, ab, support.rays, field.plane, above)
-    vol_px, area_px, gap_px = pixel_volumes(
-        height,
-        support.rays,
-        field.plane,
-        boundary,
-        z_pos_m=field.surface_m,
-        gap_fill=gap_fill,
-        inside=above,
-        reach_px=reach,
-        gap_share=share,
+        ab = plane_points(win.crop(field.surface_m), rays, field.plane)
+        share = edge_gap_share(height, ab, rays, field.plane, above)
+    vol_px, area_px, gap_px = (
+        win.paste(a, 0.0)
+        for a in pixel_volumes(
+            height,
+            rays,
+            field.plane,
+            boundary,
+            z_pos_m=win.crop(field.surface_m),
+            gap_fill=gap_fill,
+            inside=above,
+            reach_px=reach,
+            gap_share=share,
+        )
     )
+    # The sums run over the whole image, in the order they always did.
     gap = float((field.own * gap_px).sum())
-    counted = gap_fill * gap if share is None else float((field.own * gap_px * share).sum())
+    counted = gap_fill * gap if share is None else float((field.own * gap_px * win.paste(share, 0.0)).sum())
     return Integral(
         volume_px_m3=vol_px,
         area_px_m2=area_px,
         volume_m3=float((field.own * vol_px).sum()),
-        footprint_m2=float((np.clip(frac, 0, 1) * area_px).sum()),
-        edge=boundary,
+        footprint_m2=float((np.clip(footprints.fractions[k], 0, 1) * area_px).sum()),
+        edge=win.paste(boundary, False),
         gap_m3=gap,
         gap_share_mean=counted / gap if gap > 0 else 0.0,
         profile_read=share is not None,
