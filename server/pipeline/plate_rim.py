@@ -259,27 +259,72 @@ def _refine_rim(
     return pts[fit[2]]
 
 
-def _rectified(
-    lab: np.ndarray, exclude: np.ndarray, plane: Plane, rgb: Intrinsics, a0: float, b0: float, res_m: float, n_px: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The rgb image (Lab) resampled on the plane: an n_px square from plane coordinates (a0, b0)
-    at res_m per pixel. Returns (rect (n, n, 3) float32, seen (n, n) bool: inside the image
-    and 2 mm from its edge, away from the food by 5 mm, Hm: rect pixel -> rgb pixel)."""
+def _homography(plane: Plane, rgb: Intrinsics, a0: float, b0: float, res_m: float) -> np.ndarray:
+    """(3, 3) rectified pixel -> rgb pixel, for the grid from plane coordinates (a0, b0) at res_m per pixel."""
     origin, e1, e2 = plane.basis()
-    Hm = rgb.matrix @ np.column_stack([e1 * res_m, e2 * res_m, origin + a0 * e1 + b0 * e2])
-    inverse = cv2.WARP_INVERSE_MAP
-    rect = cv2.warpPerspective(lab, Hm, (n_px, n_px), flags=cv2.INTER_LINEAR | inverse).astype(np.float32)
+    return rgb.matrix @ np.column_stack([e1 * res_m, e2 * res_m, origin + a0 * e1 + b0 * e2])
+
+
+def _seen(exclude: np.ndarray, Hm: np.ndarray, res_m: float, n_px: int) -> np.ndarray:
+    """(n_px, n_px) bool: the rectified pixels inside the image and 2 mm from its edge, away
+    from the food (exclude, (H, W) bool at rgb resolution) by 5 mm."""
     # One nearest-neighbour warp tells both where the food is and where the image ends (the
     # border value, 2, is neither food nor not).
     warped = cv2.warpPerspective(
-        np.asarray(exclude, np.uint8), Hm, (n_px, n_px), flags=cv2.INTER_NEAREST | inverse, borderValue=2
+        np.asarray(exclude, np.uint8), Hm, (n_px, n_px), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=2
     )
     inside, food = (warped != 2).astype(np.uint8), (warped == 1).astype(np.uint8)
     edge_px = 2 * int(np.ceil(0.002 / res_m)) + 1
     food_px = 2 * int(np.ceil(0.005 / res_m)) + 1
     seen = cv2.erode(inside, np.ones((edge_px, edge_px), np.uint8)) > 0
     seen &= cv2.dilate(food, np.ones((food_px, food_px), np.uint8)) == 0
-    return rect, seen, Hm
+    return seen
+
+
+def _warp_lab(lab: np.ndarray, Hm: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(height, width, 3) float32: the top-left corner of the rectified Lab image (a smaller
+    output of the same warp has the same pixels, which a shifted homography need not)."""
+    size = (int(width), int(height))
+    return cv2.warpPerspective(lab, Hm, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP).astype(np.float32)
+
+
+def _rectified(
+    lab: np.ndarray, exclude: np.ndarray, plane: Plane, rgb: Intrinsics, a0: float, b0: float, res_m: float, n_px: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rgb image (Lab) resampled on the plane: an n_px square from plane coordinates (a0, b0)
+    at res_m per pixel. Returns (rect (n, n, 3) float32, seen (n, n) bool: inside the image
+    and 2 mm from its edge, away from the food by 5 mm, Hm: rect pixel -> rgb pixel)."""
+    Hm = _homography(plane, rgb, a0, b0, res_m)
+    return _warp_lab(lab, Hm, n_px, n_px), _seen(exclude, Hm, res_m, n_px), Hm
+
+
+def _gradient(rect: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """gx, gy and magnitude, (h, w) float32, of a rectified Lab image (h, w, 3) float32:
+    lightness and chroma together (a plate may differ from the table in colour only), after
+    a Gaussian smoothing of sigma_px."""
+    blur = cv2.GaussianBlur(rect, (0, 0), sigma_px)
+    gx = sum(cv2.Sobel(blur[..., c], cv2.CV_32F, 1, 0, ksize=3) for c in range(3))
+    gy = sum(cv2.Sobel(blur[..., c], cv2.CV_32F, 0, 1, ksize=3) for c in range(3))
+    return gx, gy, np.hypot(gx, gy)
+
+
+def _gradient_reach_px(sigma_px: float) -> int:
+    """How far from a pixel the image values that _gradient's result there, and at its 8
+    neighbours, depend on: the smoothing kernel's half-width (OpenCV takes round(8 sigma + 1)
+    taps for a float image, at most ceil(4 sigma) + 1 each side), Sobel's 1 and the neighbour's 1."""
+    return int(np.ceil(4.0 * sigma_px)) + 3
+
+
+def _seen_box(seen: np.ndarray, reach_px: int) -> tuple[int, int, int, int] | None:
+    """(y0, y1, x0, x1): the seen pixels' bounding box grown by reach_px and clipped to the
+    window; None when nothing is seen."""
+    rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+    if len(rows) == 0:
+        return None
+    h, w = seen.shape
+    y0, y1 = max(int(rows[0]) - reach_px, 0), min(int(rows[-1]) + 1 + reach_px, h)
+    x0, x1 = max(int(cols[0]) - reach_px, 0), min(int(cols[-1]) + 1 + reach_px, w)
+    return y0, y1, x0, x1
 
 
 def find_plate_outline(
@@ -325,25 +370,27 @@ def find_plate_outline(
     n_px = int(np.ceil(2 * half / res))
     a0, b0 = ac - half, bc - half
     lab = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2LAB)
-    rect, ok, Hm = _rectified(lab, exclude, plane, rgb, a0, b0, res, n_px)
-    # Gradient of lightness and chroma together (a plate may differ from the table in colour
-    # only), after a 2 mm smoothing.
-    blur = cv2.GaussianBlur(rect, (0, 0), 0.002 / res)
-    gx = sum(cv2.Sobel(blur[..., c], cv2.CV_32F, 1, 0, ksize=3) for c in range(3))
-    gy = sum(cv2.Sobel(blur[..., c], cv2.CV_32F, 0, 1, ksize=3) for c in range(3))
-    mag = np.hypot(gx, gy)
-    mag_ok = mag[ok]
-    if mag_ok.size < 250:
+    Hm = _homography(plane, rgb, a0, b0, res)
+    ok = _seen(exclude, Hm, res, n_px)
+    if np.count_nonzero(ok) < 250:
         return None
+    # The gradient is read only at the seen pixels and their neighbours: it is worked out in
+    # the box around them, where it equals the whole window's (the box's edges are the
+    # window's or beyond the smoothing's reach).
+    sigma_px = 0.002 / res
+    y0, y1, x0, x1 = _seen_box(ok, _gradient_reach_px(sigma_px))
+    gx, gy, mag = _gradient(_warp_lab(lab, Hm, x1, y1)[y0:, x0:], sigma_px)
+    ok_box = ok[y0:y1, x0:x1]
     # Edge pixels: maxima of the gradient along its direction, among the strongest 10 %.
-    thr = max(float(np.percentile(mag_ok, 90)), 1e-3)
-    ys, xs = np.nonzero(ok & (mag > thr))
+    thr = max(float(np.percentile(mag[ok_box], 90)), 1e-3)
+    ys, xs = np.nonzero(ok_box & (mag > thr))
     gxn, gyn = gx[ys, xs] / mag[ys, xs], gy[ys, xs] / mag[ys, xs]
     sx, sy = np.rint(gxn).astype(np.int64), np.rint(gyn).astype(np.int64)
-    fwd = mag[np.clip(ys + sy, 0, n_px - 1), np.clip(xs + sx, 0, n_px - 1)]
-    back = mag[np.clip(ys - sy, 0, n_px - 1), np.clip(xs - sx, 0, n_px - 1)]
+    h_box, w_box = mag.shape
+    fwd = mag[np.clip(ys + sy, 0, h_box - 1), np.clip(xs + sx, 0, w_box - 1)]
+    back = mag[np.clip(ys - sy, 0, h_box - 1), np.clip(xs - sx, 0, w_box - 1)]
     keep = (mag[ys, xs] >= fwd) & (mag[ys, xs] >= back)
-    ys, xs, gxn, gyn = ys[keep], xs[keep], gxn[keep], gyn[keep]
+    ys, xs, gxn, gyn = ys[keep] + y0, xs[keep] + x0, gxn[keep], gyn[keep]
     # The lip is where the plate drops to the table: keep the edges across which the depth
     # falls by more than _MIN_LIP_DROP_M between 4 mm either side (a shadow on the table, a
     # glaze border or the floor's edge has no such drop), and orient them towards the high
