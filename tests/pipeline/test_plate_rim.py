@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from server.pipeline.plate_rim import _gradient, _gradient_reach_px, _seen_box, _warp_lab
+from server.pipeline.plate_rim import _gradient, _gradient_reach_px, _median, _percentile, _seen_box, _warp_lab
 
 
 def _homography(rng) -> np.ndarray:
@@ -61,3 +61,14 @@ def test_the_gradient_in_the_seen_box_is_the_whole_windows(seed, touching_edge, 
 
 def test_nothing_seen_has_no_box():
     assert _seen_box(np.zeros((50, 50), bool), 5) is None
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_median_and_percentile_are_numpys(dtype):
+    rng = np.random.default_rng(4)
+    for n in [1, 2, 3, 10, 11, 250, 1001, 50_000]:
+        for values in (rng.standard_normal(n), rng.integers(0, 5, n)):  # ties too
+            values = np.asarray(values, dtype)
+            assert _median(values) == float(np.median(values))
+            for q in (0, 10, 50, 75, 90, 99.5, 100):
+                assert _percentile(values, q) == float(np.percentile(values, q))
