@@ -76,9 +76,12 @@ def fit_circle(ab: np.ndarray, *, trim: float = 3.0) -> tuple[np.ndarray, float,
         res = dist - r
         sig = MAD_TO_SIGMA * _median(np.abs(res[inl])) + 1e-9
         inl = np.abs(res) < trim * sig
-        if inl.sum() < 10:
+        n_in = np.count_nonzero(inl)
+        if n_in < 10:
             return None
-        J = np.column_stack([-d[inl, 0] / dist[inl], -d[inl, 1] / dist[inl], -np.ones(inl.sum())])
+        J = np.empty((n_in, 3))  # d (x, y, r) of the residuals: -(unit vectors), -1
+        np.divide(d[inl], -dist[inl, None], out=J[:, :2])
+        J[:, 2] = -1.0
         step, *_ = np.linalg.lstsq(J, -res[inl], rcond=None)
         cen, r = cen + step[:2], r + float(step[2])
         if np.abs(step).max() < 1e-7 * max(r, 1e-9):
