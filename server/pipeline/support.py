@@ -28,7 +28,7 @@ from scipy import ndimage
 
 from core.camera import Intrinsics
 from core.errors import DegenerateGeometry
-from core.robust import MAD_TO_SIGMA, mad_sigma
+from core.robust import MAD_TO_SIGMA, mad_sigma, median
 from server.pipeline.depth import ConditionedDepth
 
 MIN_SUPPORT_POINTS = 30
@@ -110,7 +110,7 @@ def _refine(p: np.ndarray, n: np.ndarray, d: float, threshold_m: float) -> tuple
             break
         n, d = _orient(*_plane_from_points(p[inl]))
         r = p @ n + d
-        sigma = MAD_TO_SIGMA * np.median(np.abs(r[inl]))
+        sigma = MAD_TO_SIGMA * median(np.abs(r[inl]))
         thr = float(np.clip(3.0 * sigma, 0.3 * threshold_m, threshold_m))
         previous, inl = inl, np.abs(r) < thr
         if np.array_equal(inl, previous):  # a fixed point: another round would fit the same plane

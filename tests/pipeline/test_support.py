@@ -122,3 +122,22 @@ def test_clipped_sd_stops_at_its_fixed_point_with_the_same_answer():
         sd = mad_sigma(inside)
         band = max(3.0 * sd, 0.003)
     assert clipped_sd(r, 0.003) == sd
+
+
+def test_median_is_numpys_to_the_bit():
+    """core.robust.median (one partition) returns np.median's value, signed zeros and NaN included."""
+    from core.robust import median
+
+    rng = np.random.default_rng(7)
+    for i in range(2000):
+        n = int(rng.integers(1, 40)) if i % 2 else int(rng.integers(1, 3000))
+        x = [
+            rng.normal(size=n),
+            rng.integers(-2, 3, n) * rng.choice([0.0, -0.0, 1e-3], n),  # ties and zeros of both signs
+            np.where(rng.random(n) < 0.02, np.nan, rng.normal(size=n)),
+            rng.choice([-0.0, 0.0, 5e-324, -5e-324, np.inf, -np.inf, 1e308], n),  # extremes
+        ][i % 4]
+        with np.errstate(all="ignore"):
+            expected, got = np.median(x), median(x)
+        assert type(got) is type(expected)
+        assert np.array_equal(got, expected, equal_nan=True) and np.signbit(got) == np.signbit(expected)
