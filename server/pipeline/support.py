@@ -76,16 +76,25 @@ class Plane:
 
 def _plane_from_points(p: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares plane through (N, 3) points: the normal is the eigenvector of the smallest
-    eigenvalue of their scatter matrix, computed after centring and scaling."""
-    c = p.mean(axis=0)
-    q = p - c
-    scale = float(np.sqrt((q * q).sum(axis=1).mean()))
+    eigenvalue of their scatter matrix, computed after centring and scaling.
+
+    The centring and scaling run column by column: numpy's reductions and broadcasts along the
+    rows of an (N, 3) array loop over each row's three values, several times slower. They give
+    the same bits: p.mean(axis=0) adds the rows in order, as a running sum does, and a row's sum
+    of three squares is ((x + y) + z) (tests/pipeline/test_support.py checks both).
+    """
+    c = np.array([np.cumsum(p[:, j])[-1] for j in range(3)]) / len(p)
+    q = np.empty_like(p)
+    for j in range(3):
+        np.subtract(p[:, j], c[j], out=q[:, j])
+    sq = q * q
+    scale = float(np.sqrt((sq[:, 0] + sq[:, 1] + sq[:, 2]).mean()))
     if not np.isfinite(scale) or scale <= 0:
         raise DegenerateGeometry(
             "the support points all coincide, so no plane can be fitted: "
             "make sure the plate or table is in view of the depth sensor"
         )
-    q = q / scale
+    q /= scale
     evals, evecs = np.linalg.eigh(q.T @ q)
     if evals[1] < 1e-6 * evals[2]:  # singular values s1 < 1e-3 s0
         raise DegenerateGeometry(
@@ -106,12 +115,13 @@ def _refine(p: np.ndarray, n: np.ndarray, d: float, threshold_m: float) -> tuple
     thr = threshold_m
     inl = np.abs(p @ n + d) < thr
     for _ in range(4):
-        if inl.sum() < MIN_SUPPORT_POINTS:
+        if np.count_nonzero(inl) < MIN_SUPPORT_POINTS:
             break
-        n, d = _orient(*_plane_from_points(p[inl]))
+        # np.compress selects the same rows as boolean indexing, several times faster.
+        n, d = _orient(*_plane_from_points(np.compress(inl, p, axis=0)))
         r = p @ n + d
-        sigma = MAD_TO_SIGMA * median(np.abs(r[inl]))
-        thr = float(np.clip(3.0 * sigma, 0.3 * threshold_m, threshold_m))
+        sigma = MAD_TO_SIGMA * median(np.abs(np.compress(inl, r)))
+        thr = float(min(max(3.0 * sigma, 0.3 * threshold_m), threshold_m))
         previous, inl = inl, np.abs(r) < thr
         if np.array_equal(inl, previous):  # a fixed point: another round would fit the same plane
             break

@@ -141,3 +141,28 @@ def test_median_is_numpys_to_the_bit():
             expected, got = np.median(x), median(x)
         assert type(got) is type(expected)
         assert np.array_equal(got, expected, equal_nan=True) and np.signbit(got) == np.signbit(expected)
+
+
+def test_plane_from_points_column_by_column_is_the_plain_fit_to_the_bit():
+    """_plane_from_points centres and scales column by column; the row-wise numpy it replaces
+    (p.mean(axis=0), p - c, (q * q).sum(axis=1)) must give the same normal and offset bits."""
+    from server.pipeline.support import _plane_from_points
+
+    def plain(p):
+        c = p.mean(axis=0)
+        q = p - c
+        q = q / float(np.sqrt((q * q).sum(axis=1).mean()))
+        n = np.linalg.eigh(q.T @ q)[1][:, 0]
+        return n, float(-n @ c)
+
+    rng = np.random.default_rng(11)
+    for i in range(200):
+        m = int(rng.integers(30, 20000)) if i % 4 == 0 else int(rng.integers(30, 2000))
+        normal = rng.normal(size=3)
+        p = _plane_points(rng, m, normal, float(rng.uniform(0.2, 1.0)), float(rng.choice([1e-4, 1e-3, 1e-2])))
+        if i % 3 == 0:
+            p = np.vstack([p, rng.uniform(-0.3, 0.3, (m // 4, 3))])  # clutter off the plane
+        n, d = _plane_from_points(p)
+        n_plain, d_plain = plain(p)
+        np.testing.assert_array_equal(n, n_plain)
+        assert d == d_plain
