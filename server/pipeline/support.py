@@ -163,6 +163,13 @@ def _distinct(normals: np.ndarray, offsets: np.ndarray, order: np.ndarray, thres
     return order[np.sort(first)[:k]]
 
 
+def _msac_costs(resid_m: np.ndarray, threshold_m: float, dtype: type | None = None) -> np.ndarray:
+    """MSAC costs (summed over axis 0) of (N, ...) residuals, which are overwritten: the
+    temporaries of a matrix of candidates' residuals cost more than the arithmetic."""
+    np.abs(resid_m, out=resid_m)
+    return np.minimum(resid_m, threshold_m, out=resid_m).sum(axis=0, dtype=dtype)
+
+
 def fit_plane(
     points_m: np.ndarray,
     *,
@@ -216,9 +223,10 @@ def fit_plane(
         n_new, o_new = _candidates(p, wanted - drawn, rng, up, cos_max)
         drawn = wanted
         # Scored in single precision: residuals of millimetres at a metre are far above its error.
-        r = np.abs(sub32 @ n_new.T.astype(np.float32) + o_new.astype(np.float32))
+        r = sub32 @ n_new.T.astype(np.float32)
+        r += o_new.astype(np.float32)
         normals, offsets = np.vstack([normals, n_new]), np.concatenate([offsets, o_new])
-        cost = np.concatenate([cost, np.minimum(r, thr32).sum(axis=0, dtype=np.float64)])
+        cost = np.concatenate([cost, _msac_costs(r, thr32, dtype=np.float64)])
         if len(cost):
             best = int(np.argmin(cost))
             share = rival_share * float(np.mean(np.abs(sub @ normals[best] + offsets[best]) < threshold_m))
@@ -238,14 +246,16 @@ def fit_plane(
     # The subset cannot tell two surfaces of nearly equal support apart (a table beside a bowl's
     # wall): the best distinct candidates on it are scored again on all points.
     shortlist = _distinct(normals, offsets, np.argsort(cost), threshold_m, SHORTLIST)
-    full = np.minimum(np.abs(p @ normals[shortlist].T + offsets[shortlist]), threshold_m).sum(axis=0)
+    r = p @ normals[shortlist].T
+    r += offsets[shortlist]
+    full = _msac_costs(r, threshold_m)
     # Locally optimised RANSAC: the best few are each refined by least squares on their inliers
     # (one candidate's refinement may settle on either of two nearby surfaces), the refined plane
     # of lowest cost wins, and it is refined once more on all points.
     best_cost, best_plane = np.inf, None
     for j in shortlist[np.argsort(full)[:REFINED_CANDIDATES]]:
         n, d, _ = _refine(sub, normals[j], float(offsets[j]), threshold_m)
-        refined_cost = float(np.minimum(np.abs(p @ n + d), threshold_m).sum())
+        refined_cost = float(_msac_costs(p @ n + d, threshold_m))
         if refined_cost < best_cost:
             best_cost, best_plane = refined_cost, (n, d)
     n, d, inl = _refine(p, *best_plane, threshold_m)
