@@ -119,10 +119,10 @@ def _refine(p: np.ndarray, n: np.ndarray, d: float, threshold_m: float) -> tuple
             break
         # np.compress selects the same rows as boolean indexing, several times faster.
         n, d = _orient(*_plane_from_points(np.compress(inl, p, axis=0)))
-        r = p @ n + d
-        sigma = MAD_TO_SIGMA * median(np.abs(np.compress(inl, r)))
+        dist = np.abs(p @ n + d)
+        sigma = MAD_TO_SIGMA * median(np.compress(inl, dist))
         thr = float(min(max(3.0 * sigma, 0.3 * threshold_m), threshold_m))
-        previous, inl = inl, np.abs(r) < thr
+        previous, inl = inl, dist < thr
         if np.array_equal(inl, previous):  # a fixed point: another round would fit the same plane
             break
     return n, float(d), inl
@@ -194,7 +194,8 @@ def fit_plane(
     Raises DegenerateGeometry when there are too few points or no plane fits.
     """
     p = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-    p = p[np.all(np.isfinite(p), axis=1)]
+    finite = np.isfinite(p)  # by column: np.all(axis=1) would loop over each row's three values
+    p = np.compress(finite[:, 0] & finite[:, 1] & finite[:, 2], p, axis=0)
     if len(p) < MIN_SUPPORT_POINTS:
         raise DegenerateGeometry(
             f"only {len(p)} depth pixels show the support surface (need {MIN_SUPPORT_POINTS}): "
@@ -214,7 +215,7 @@ def fit_plane(
 
     # MSAC: inliers pay their residual, outliers the threshold. Candidates are scored on a fixed
     # random subset of the points.
-    sub = p if len(p) <= SCORE_POINTS else p[rng.choice(len(p), SCORE_POINTS, replace=False)]
+    sub = p if len(p) <= SCORE_POINTS else p.take(rng.choice(len(p), SCORE_POINTS, replace=False), axis=0)
     sub32, thr32 = sub.astype(np.float32), np.float32(threshold_m)
     normals, offsets = np.zeros((0, 3)), np.zeros(0)
     cost = np.zeros(0)
@@ -259,17 +260,17 @@ def fit_plane(
         if refined_cost < best_cost:
             best_cost, best_plane = refined_cost, (n, d)
     n, d, inl = _refine(p, *best_plane, threshold_m)
-    if inl.sum() < MIN_SUPPORT_POINTS:
+    n_inliers = np.count_nonzero(inl)
+    if n_inliers < MIN_SUPPORT_POINTS:
         raise DegenerateGeometry(
-            f"only {int(inl.sum())} support pixels agree on one plane: "
-            "the surface around the food must be flat and in view"
+            f"only {n_inliers} support pixels agree on one plane: the surface around the food must be flat and in view"
         )
-    r = p[inl] @ n + d
+    r = np.compress(inl, p, axis=0) @ n + d
     return Plane(
         normal=n,
         offset_m=float(d),
         rmse_m=float(np.sqrt(np.mean(r**2))),
-        n_inliers=int(inl.sum()),
+        n_inliers=n_inliers,
         inlier_fraction=float(inl.mean()),
     )
 
