@@ -110,22 +110,39 @@ def _orient(n: np.ndarray, d: float) -> tuple[np.ndarray, float]:
     return (n, d) if d > 0 else (-n, -d)
 
 
-def _refine(p: np.ndarray, n: np.ndarray, d: float, threshold_m: float) -> tuple[np.ndarray, float, np.ndarray]:
-    """Least squares on the inliers, iterated with a threshold from their own spread."""
-    thr = threshold_m
-    inl = np.abs(p @ n + d) < thr
+def _refine(
+    p: np.ndarray, n: np.ndarray, d: float, threshold_m: float, rounds: dict | None = None
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Least squares on the inliers, iterated with a threshold from their own spread.
+
+    rounds : the rounds done already on the same points p with the same threshold_m, by their
+    inliers (a round's outcome depends on nothing else): the shortlisted candidates often settle
+    on the same inliers, and the winner's final refinement retraces its own when p is the subset.
+    """
+    rounds = {} if rounds is None else rounds
+    inl = np.abs(p @ n + d) < threshold_m
     for _ in range(4):
         if np.count_nonzero(inl) < MIN_SUPPORT_POINTS:
             break
-        # np.compress selects the same rows as boolean indexing, several times faster.
-        n, d = _orient(*_plane_from_points(np.compress(inl, p, axis=0)))
-        dist = np.abs(p @ n + d)
-        sigma = MAD_TO_SIGMA * median(np.compress(inl, dist))
-        thr = float(min(max(3.0 * sigma, 0.3 * threshold_m), threshold_m))
-        previous, inl = inl, dist < thr
+        key = inl.tobytes()
+        if key not in rounds:
+            rounds[key] = _refine_round(p, inl, threshold_m)
+        n, d, following = rounds[key]
+        previous, inl = inl, following
         if np.array_equal(inl, previous):  # a fixed point: another round would fit the same plane
             break
     return n, float(d), inl
+
+
+def _refine_round(p: np.ndarray, inl: np.ndarray, threshold_m: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """One round of _refine: the plane through the inliers and the points within three of their
+    robust sds of it (the band clipped to 0.3 to 1 threshold_m)."""
+    # np.compress selects the same rows as boolean indexing, several times faster.
+    n, d = _orient(*_plane_from_points(np.compress(inl, p, axis=0)))
+    dist = np.abs(p @ n + d)
+    sigma = MAD_TO_SIGMA * median(np.compress(inl, dist))
+    thr = float(min(max(3.0 * sigma, 0.3 * threshold_m), threshold_m))
+    return n, d, dist < thr
 
 
 def _candidates(
@@ -253,13 +270,13 @@ def fit_plane(
     # Locally optimised RANSAC: the best few are each refined by least squares on their inliers
     # (one candidate's refinement may settle on either of two nearby surfaces), the refined plane
     # of lowest cost wins, and it is refined once more on all points.
-    best_cost, best_plane = np.inf, None
+    best_cost, best_plane, sub_rounds = np.inf, None, {}
     for j in shortlist[np.argsort(full)[:REFINED_CANDIDATES]]:
-        n, d, _ = _refine(sub, normals[j], float(offsets[j]), threshold_m)
+        n, d, _ = _refine(sub, normals[j], float(offsets[j]), threshold_m, sub_rounds)
         refined_cost = float(_msac_costs(p @ n + d, threshold_m))
         if refined_cost < best_cost:
             best_cost, best_plane = refined_cost, (n, d)
-    n, d, inl = _refine(p, *best_plane, threshold_m)
+    n, d, inl = _refine(p, *best_plane, threshold_m, sub_rounds if sub is p else None)
     n_inliers = np.count_nonzero(inl)
     if n_inliers < MIN_SUPPORT_POINTS:
         raise DegenerateGeometry(

@@ -166,3 +166,42 @@ def test_plane_from_points_column_by_column_is_the_plain_fit_to_the_bit():
         n_plain, d_plain = plain(p)
         np.testing.assert_array_equal(n, n_plain)
         assert d == d_plain
+
+
+def test_refine_with_shared_rounds_is_the_plain_refinement_to_the_bit():
+    """_refine reuses the rounds of earlier candidates on the same points: each candidate's
+    answer must be the one the plain loop gives it alone."""
+    from server.pipeline.support import _orient, _plane_from_points, _refine
+
+    def plain(p, n, d, threshold_m):
+        thr = threshold_m
+        inl = np.abs(p @ n + d) < thr
+        for _ in range(4):
+            if inl.sum() < 30:
+                break
+            n, d = _orient(*_plane_from_points(p[inl]))
+            r = p @ n + d
+            thr = float(np.clip(3.0 * 1.4826 * np.median(np.abs(r[inl])), 0.3 * threshold_m, threshold_m))
+            previous, inl = inl, np.abs(r) < thr
+            if np.array_equal(inl, previous):
+                break
+        return n, float(d), inl
+
+    rng = np.random.default_rng(13)
+    for _ in range(30):
+        m = int(rng.integers(100, 1500))
+        plate = _plane_points(rng, m, [0.0, -0.5, -0.866], 0.4, 0.001)
+        table = _plane_points(rng, m // 2, [0.0, -0.5, -0.866], 0.415, 0.001)  # 15 mm below
+        p = np.vstack([plate, table, rng.uniform(-0.2, 0.4, (m // 5, 3))])
+        rounds = {}
+        for _ in range(4):  # nearby candidates, which often settle on the same inliers
+            n = np.array([0.0, -0.5, -0.866]) + rng.normal(0, 0.01, 3)
+            n /= np.linalg.norm(n)
+            d = float(rng.choice([0.4, 0.415]) + rng.normal(0, 0.002))
+            thr = float(rng.choice([0.002, 0.004]))
+            got = _refine(p, n, d, 0.004, rounds)
+            expected = plain(p, n, d, 0.004)
+            np.testing.assert_array_equal(got[0], expected[0])
+            assert got[1] == expected[1]
+            np.testing.assert_array_equal(got[2], expected[2])
+            np.testing.assert_array_equal(_refine(p, n, d, thr)[2], plain(p, n, d, thr)[2])
