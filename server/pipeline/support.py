@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -396,6 +397,24 @@ def clipped_sd(resid_m: np.ndarray, start_m: float, rounds: int = 6) -> float:
     return sd
 
 
+def _points(rays: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+    """rays * depth_m[..., None] ((h, w, 3) rays, (h, w) metres), one coordinate at a time: the
+    broadcast product loops over each pixel's three values."""
+    points = np.empty_like(rays, dtype=np.result_type(rays, depth_m))
+    for j in range(3):
+        np.multiply(rays[..., j], depth_m, out=points[..., j])
+    return points
+
+
+def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
+    """ndimage.binary_dilation(mask, iterations=px) of an (h, w) bool mask: px 4-connected steps,
+    by OpenCV for px >= 1 (many times faster; the same pixels, the outside counting as False)."""
+    if px < 1:  # SciPy's meaning: dilate until nothing changes
+        return ndimage.binary_dilation(mask, iterations=px)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    return cv2.dilate(mask.astype(np.uint8), cross, iterations=px).astype(bool)
+
+
 def fit_support(
     cond: ConditionedDepth,
     depth: Intrinsics,
@@ -418,10 +437,10 @@ def fit_support(
     """
     if fitted is None:
         rays = depth.rays()
-        points, points_s = rays * cond.depth_m[..., None], rays * cond.smooth_m[..., None]
+        points, points_s = _points(rays, cond.depth_m), _points(rays, cond.smooth_m)
     else:
         rays, points, points_s = fitted.rays, fitted.points_m, fitted.points_smooth_m
-    gap = ndimage.binary_dilation(covered, iterations=params.gap_px) if covered.any() else covered
+    gap = _dilate(covered, params.gap_px) if covered.any() else covered
     support = cond.valid & ~gap
     fit_on = support
     if plate_fractions is not None:
@@ -434,7 +453,7 @@ def fit_support(
         plane = fitted.plane
     else:
         plane = fit_plane(
-            points_s[fit_on],
+            np.compress(fit_on.ravel(), points_s.reshape(-1, 3), axis=0),  # points_s[fit_on], faster
             gravity=gravity,
             threshold_m=thr,
             rng=np.random.default_rng(params.seed),

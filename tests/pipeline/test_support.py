@@ -205,3 +205,22 @@ def test_refine_with_shared_rounds_is_the_plain_refinement_to_the_bit():
             assert got[1] == expected[1]
             np.testing.assert_array_equal(got[2], expected[2])
             np.testing.assert_array_equal(_refine(p, n, d, thr)[2], plain(p, n, d, thr)[2])
+
+
+def test_dilate_and_points_are_scipys_and_numpys():
+    """fit_support's OpenCV dilation and per-coordinate product give the same pixels and bits."""
+    from scipy import ndimage
+
+    from server.pipeline.support import _dilate, _points
+
+    rng = np.random.default_rng(17)
+    for i in range(40):
+        h, w = (int(v) for v in rng.integers(1, 40, 2))
+        mask = rng.random((h, w)) < rng.choice([0.01, 0.1, 0.5])  # blobs reaching the image's edges
+        for px in (1, 2, 3):
+            np.testing.assert_array_equal(_dilate(mask, px), ndimage.binary_dilation(mask, iterations=px))
+        rays = np.stack([rng.normal(size=(h, w)), rng.normal(size=(h, w)), np.ones((h, w))], axis=-1)
+        depth = rng.uniform(0.0, 1.0, (h, w)).astype(np.float32 if i % 2 else np.float64)
+        points = _points(rays, depth)
+        np.testing.assert_array_equal(points, rays * depth[..., None])
+        assert points.dtype == np.float64
