@@ -152,14 +152,22 @@ def _candidates(
     """Planes through n random triples of points, oriented with the camera on the positive side,
     kept where their normal is within the allowed angle of `up`: (normals (k, 3), offsets (k,))."""
     idx = rng.integers(0, len(p), size=(n, 3))
-    a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
-    normals = np.cross(b - a, c - a)
-    norms = np.linalg.norm(normals, axis=1)
+    a, b, c = p.take(idx.T, axis=0)
+    u, v = b - a, c - a
+    # np.cross(u, v) and np.linalg.norm(axis=1) written out: the same products and sums (a row's
+    # three squares add as ((x + y) + z)), without the overhead of their general cases.
+    normals = np.empty_like(u)
+    normals[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    normals[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    normals[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    sq = normals * normals
+    norms = np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2])
     ok = norms > 1e-12
     normals = normals[ok] / norms[ok, None]
     offsets = -np.einsum("ij,ij->i", normals, a[ok])
     flip = offsets < 0
-    normals[flip], offsets[flip] = -normals[flip], -offsets[flip]
+    np.negative(normals, out=normals, where=flip[:, None])
+    np.negative(offsets, out=offsets, where=flip)
     if up is not None:
         agree = normals @ up >= cos_max
         normals, offsets = normals[agree], offsets[agree]

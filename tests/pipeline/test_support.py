@@ -224,3 +224,32 @@ def test_dilate_and_points_are_scipys_and_numpys():
         points = _points(rays, depth)
         np.testing.assert_array_equal(points, rays * depth[..., None])
         assert points.dtype == np.float64
+
+
+def test_candidates_are_the_plain_cross_products_to_the_bit():
+    """_candidates writes np.cross and np.linalg.norm out by coordinate: the same planes."""
+    from server.pipeline.support import _candidates
+
+    def plain(p, n, rng, up, cos_max):
+        idx = rng.integers(0, len(p), size=(n, 3))
+        a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
+        normals = np.cross(b - a, c - a)
+        norms = np.linalg.norm(normals, axis=1)
+        ok = norms > 1e-12
+        normals = normals[ok] / norms[ok, None]
+        offsets = -np.einsum("ij,ij->i", normals, a[ok])
+        flip = offsets < 0
+        normals[flip], offsets[flip] = -normals[flip], -offsets[flip]
+        agree = normals @ up >= cos_max
+        return normals[agree], offsets[agree]
+
+    rng = np.random.default_rng(19)
+    up = np.array([0.0, -0.5, -0.866])
+    for seed in range(30):
+        m = int(rng.integers(3, 3000))
+        p = np.vstack([_plane_points(rng, m, up, 0.4, 0.002), rng.uniform(-0.3, 0.5, (m // 3, 3))])
+        p[: m // 10] = p[0]  # repeated points: degenerate triples are dropped
+        got = _candidates(p, 300, np.random.default_rng(seed), up, np.cos(np.radians(25.0)))
+        expected = plain(p, 300, np.random.default_rng(seed), up, np.cos(np.radians(25.0)))
+        np.testing.assert_array_equal(got[0], expected[0])
+        np.testing.assert_array_equal(got[1], expected[1])
