@@ -18,36 +18,11 @@ import cv2
 import numpy as np
 
 from core.camera import Intrinsics
-from core.robust import MAD_TO_SIGMA
+from core.robust import MAD_TO_SIGMA, median, percentile
 from server.pipeline.align import rgb_to_depth
 from server.pipeline.depth import ConditionedDepth
 from server.pipeline.masks import outline_points
 from server.pipeline.support import Plane, Support, plane_coords
-
-
-def _median(values: np.ndarray) -> float:
-    """np.median of a 1-D float array without NaN, by one partition instead of numpy's
-    checked, general one: the middle value, or the mean of the middle two in the array's dtype."""
-    n = len(values)
-    half = n // 2
-    if n % 2:
-        return float(np.partition(values, half)[half])
-    part = np.partition(values, half)
-    return float((part[:half].max() + part[half]) / 2)
-
-
-def _percentile(values: np.ndarray, q: float) -> float:
-    """np.percentile(values, q) of a 1-D float array without NaN (its linear method, with
-    numpy's interpolation between the two order statistics), by one partition."""
-    n = len(values)
-    virtual = (n - 1) * (q / 100)
-    k = int(np.floor(virtual))
-    if k >= n - 1:
-        return float(values.max())
-    part = np.partition(values, k)
-    below, above, t = part[k], part[k + 1 :].min(), virtual - k
-    step = above - below
-    return float(above - step * (1 - t) if t >= 0.5 else below + step * t)
 
 
 def fit_circle(ab: np.ndarray, *, trim: float = 3.0) -> tuple[np.ndarray, float, np.ndarray] | None:
@@ -74,7 +49,7 @@ def fit_circle(ab: np.ndarray, *, trim: float = 3.0) -> tuple[np.ndarray, float,
         d = ab - cen
         dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
         res = dist - r
-        sig = MAD_TO_SIGMA * _median(np.abs(res[inl])) + 1e-9
+        sig = MAD_TO_SIGMA * float(median(np.abs(res[inl]))) + 1e-9
         inl = np.abs(res) < trim * sig
         n_in = np.count_nonzero(inl)
         if n_in < 10:
@@ -183,7 +158,7 @@ def rim_height(
     band = valid & (rr <= r) & (rr >= r - band_m)
     if band.sum() < 10:
         return None
-    return max(_percentile(plane.height(points_m[band]), 90), 0.0)
+    return max(percentile(plane.height(points_m[band]), 90), 0.0)
 
 
 # Plate outline from the rgb image. The search window for the plate's radius: the known
@@ -276,7 +251,7 @@ def _refine_rim(
     rk = rs[0] + 0.25 * (k + 0.5 + np.clip(frac, -0.5, 0.5))  # der[k] sits between samples k, k+1
     if not seen.any():
         return None
-    strong = d1 > 0.5 * _median(d1[seen])  # weak spots (the table matching the plate) drop out
+    strong = d1 > 0.5 * float(median(d1[seen]))  # weak spots (the table matching the plate) drop out
     use = seen & strong & interior
     if use.sum() < 30:
         return None
@@ -410,7 +385,7 @@ def find_plate_outline(
     gx, gy, mag = _gradient(_warp_lab(lab, Hm, x1, y1)[y0:, x0:], sigma_px)
     ok_box = ok[y0:y1, x0:x1]
     # Edge pixels: maxima of the gradient along its direction, among the strongest 10 %.
-    thr = max(_percentile(mag[ok_box], 90), 1e-3)
+    thr = max(percentile(mag[ok_box], 90), 1e-3)
     ys, xs = np.nonzero(ok_box & (mag > thr))
     gxn, gyn = gx[ys, xs] / mag[ys, xs], gy[ys, xs] / mag[ys, xs]
     sx, sy = np.rint(gxn).astype(np.int64), np.rint(gyn).astype(np.int64)

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from server.pipeline.plate_rim import _gradient, _gradient_reach_px, _median, _percentile, _seen_box, _warp_lab
+from core.robust import median, percentile
+from server.pipeline.plate_rim import _gradient, _gradient_reach_px, _seen_box, _warp_lab
 
 
 def _homography(rng) -> np.ndarray:
@@ -69,6 +70,6 @@ def test_median_and_percentile_are_numpys(dtype):
     for n in [1, 2, 3, 10, 11, 250, 1001, 50_000]:
         for values in (rng.standard_normal(n), rng.integers(0, 5, n)):  # ties too
             values = np.asarray(values, dtype)
-            assert _median(values) == float(np.median(values))
+            assert float(median(values)) == float(np.median(values))
             for q in (0, 10, 50, 75, 90, 99.5, 100):
-                assert _percentile(values, q) == float(np.percentile(values, q))
+                assert percentile(values, q) == float(np.percentile(values, q))
