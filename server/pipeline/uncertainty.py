@@ -155,9 +155,9 @@ def reference_noise(
         fill = fill_heights(np.where(known, r, 0.0), known, np.zeros(probe.shape, int), where=near & ~known)
         if not np.isfinite(fill[probe]).all():
             continue
-        errs.append(float(np.sum(weights * (r - fill)) / np.sum(weights)))
-        if np.isnan(errs[-1]):  # the RMS is NaN whatever the other probes give
-            return float("nan")
+        # Over the footprint only: the window's other pixels (food, table) are no reference.
+        w_p = weights[probe]
+        errs.append(float(np.sum(w_p * (r[probe] - fill[probe])) / np.sum(w_p)))
     if len(errs) < min_probes:
         return float("nan")
     return float(np.sqrt(np.mean(np.square(errs))))
