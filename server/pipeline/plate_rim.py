@@ -23,6 +23,7 @@ from server.pipeline.align import rgb_to_depth
 from server.pipeline.depth import ConditionedDepth
 from server.pipeline.masks import outline_points
 from server.pipeline.support import Plane, Support, plane_coords
+from server.pipeline.window import Window
 
 
 def fit_circle(ab: np.ndarray, *, trim: float = 3.0) -> tuple[np.ndarray, float, np.ndarray] | None:
@@ -318,16 +319,20 @@ def _gradient_reach_px(sigma_px: float) -> int:
     return int(np.ceil(4.0 * sigma_px)) + 3
 
 
-def _seen_box(seen: np.ndarray, reach_px: int) -> tuple[int, int, int, int] | None:
-    """(y0, y1, x0, x1): the seen pixels' bounding box grown by reach_px and clipped to the
-    window; None when nothing is seen."""
-    rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
-    if len(rows) == 0:
-        return None
-    h, w = seen.shape
-    y0, y1 = max(int(rows[0]) - reach_px, 0), min(int(rows[-1]) + 1 + reach_px, h)
-    x0, x1 = max(int(cols[0]) - reach_px, 0), min(int(cols[-1]) + 1 + reach_px, w)
-    return y0, y1, x0, x1
+def _gradient_of_seen_rows(
+    lab: np.ndarray, Hm: np.ndarray, seen: np.ndarray, sigma_px: float
+) -> tuple[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """_gradient of the rectified window (seen : (n, n) bool, its seen pixels) in the band of
+    rows around the seen pixels, which is all that is read of it (the seen pixels and their
+    neighbours): (the band's first row, its gx, gy and magnitude).
+
+    The band's values equal the whole window's: its edges are the window's or beyond the
+    smoothing's reach. It spans every column because OpenCV's filters split a row into
+    vectorised and scalar parts by its width, which round differently: a narrower box would
+    move the gradient's last bits.
+    """
+    rows = Window.around(seen, _gradient_reach_px(sigma_px))
+    return rows.y0, _gradient(_warp_lab(lab, Hm, seen.shape[1], rows.y1)[rows.y0 :], sigma_px)
 
 
 def find_plate_outline(
@@ -377,23 +382,18 @@ def find_plate_outline(
     ok = _seen(exclude, Hm, res, n_px)
     if np.count_nonzero(ok) < 250:
         return None
-    # The gradient is read only at the seen pixels and their neighbours: it is worked out in
-    # the box around them, where it equals the whole window's (the box's edges are the
-    # window's or beyond the smoothing's reach).
-    sigma_px = 0.002 / res
-    y0, y1, x0, x1 = _seen_box(ok, _gradient_reach_px(sigma_px))
-    gx, gy, mag = _gradient(_warp_lab(lab, Hm, x1, y1)[y0:, x0:], sigma_px)
-    ok_box = ok[y0:y1, x0:x1]
+    y0, (gx, gy, mag) = _gradient_of_seen_rows(lab, Hm, ok, 0.002 / res)
+    ok_band = ok[y0 : y0 + len(mag)]
     # Edge pixels: maxima of the gradient along its direction, among the strongest 10 %.
-    thr = max(percentile(mag[ok_box], 90), 1e-3)
-    ys, xs = np.nonzero(ok_box & (mag > thr))
+    thr = max(percentile(mag[ok_band], 90), 1e-3)
+    ys, xs = np.nonzero(ok_band & (mag > thr))
     gxn, gyn = gx[ys, xs] / mag[ys, xs], gy[ys, xs] / mag[ys, xs]
     sx, sy = np.rint(gxn).astype(np.int64), np.rint(gyn).astype(np.int64)
-    h_box, w_box = mag.shape
-    fwd = mag[np.clip(ys + sy, 0, h_box - 1), np.clip(xs + sx, 0, w_box - 1)]
-    back = mag[np.clip(ys - sy, 0, h_box - 1), np.clip(xs - sx, 0, w_box - 1)]
+    h_band, w_band = mag.shape
+    fwd = mag[np.clip(ys + sy, 0, h_band - 1), np.clip(xs + sx, 0, w_band - 1)]
+    back = mag[np.clip(ys - sy, 0, h_band - 1), np.clip(xs - sx, 0, w_band - 1)]
     keep = (mag[ys, xs] >= fwd) & (mag[ys, xs] >= back)
-    ys, xs, gxn, gyn = ys[keep] + y0, xs[keep] + x0, gxn[keep], gyn[keep]
+    ys, xs, gxn, gyn = ys[keep] + y0, xs[keep], gxn[keep], gyn[keep]
     # The lip is where the plate drops to the table: keep the edges across which the depth
     # falls by more than _MIN_LIP_DROP_M between 4 mm either side (a shadow on the table, a
     # glaze border or the floor's edge has no such drop), and orient them towards the high

@@ -6,8 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from core.robust import median, percentile
-from server.pipeline.plate_rim import _gradient, _gradient_reach_px, _seen_box, _warp_lab
+from server.pipeline.plate_rim import _gradient, _gradient_of_seen_rows, _warp_lab
 
 
 def _homography(rng) -> np.ndarray:
@@ -42,34 +41,22 @@ def _blob(rng, n: int, touching_edge: bool) -> np.ndarray:
     return seen & ((yy - cy) ** 2 + (xx - cx) ** 2 > (n // 10) ** 2)
 
 
-@pytest.mark.parametrize(
-    "seed,touching_edge,sigma_px", [(0, False, 1.0), (1, True, 1.0), (2, False, 1.3), (3, True, 2.0)]
-)
-def test_the_gradient_in_the_seen_box_is_the_whole_windows(seed, touching_edge, sigma_px):
+@pytest.mark.parametrize("seed", range(4))
+def test_the_gradient_of_the_seen_rows_is_the_whole_windows(seed):
+    # Windows of many widths and seen regions of many sizes: a box cut narrower than the
+    # window moves the last bits of OpenCV's blur in a few columns of most of these.
     rng = np.random.default_rng(seed)
-    n = 301
-    rect = rng.integers(0, 256, (n, n, 3)).astype(np.float32)
-    seen = _blob(rng, n, touching_edge)
-    whole = _gradient(rect, sigma_px)
-    y0, y1, x0, x1 = _seen_box(seen, _gradient_reach_px(sigma_px))
-    boxed = _gradient(rect[y0:y1, x0:x1], sigma_px)
-    # What is read: the seen pixels and their 8 neighbours.
-    read = cv2.dilate(seen.astype(np.uint8), np.ones((3, 3), np.uint8))[y0:y1, x0:x1] > 0
-    assert read.sum() == cv2.dilate(seen.astype(np.uint8), np.ones((3, 3), np.uint8)).sum()
-    for w, b in zip(whole, boxed):
-        np.testing.assert_array_equal(b[read], w[y0:y1, x0:x1][read])
-
-
-def test_nothing_seen_has_no_box():
-    assert _seen_box(np.zeros((50, 50), bool), 5) is None
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_median_and_percentile_are_numpys(dtype):
-    rng = np.random.default_rng(4)
-    for n in [1, 2, 3, 10, 11, 250, 1001, 50_000]:
-        for values in (rng.standard_normal(n), rng.integers(0, 5, n)):  # ties too
-            values = np.asarray(values, dtype)
-            assert float(median(values)) == float(np.median(values))
-            for q in (0, 10, 50, 75, 90, 99.5, 100):
-                assert percentile(values, q) == float(np.percentile(values, q))
+    lab = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    for _ in range(10):
+        Hm = _homography(rng)
+        n = int(rng.integers(60, 240))
+        sigma_px = float(rng.uniform(0.7, 2.0))
+        seen = _blob(rng, n, touching_edge=bool(rng.integers(2)))
+        whole = _gradient(_warp_lab(lab, Hm, n, n), sigma_px)
+        y0, band = _gradient_of_seen_rows(lab, Hm, seen, sigma_px)
+        # What is read: the seen pixels and their 8 neighbours, all inside the band.
+        read = cv2.dilate(seen.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        rows = slice(y0, y0 + len(band[0]))
+        assert read[rows].sum() == read.sum()
+        for w, b in zip(whole, band):
+            np.testing.assert_array_equal(b[read[rows]], w[rows][read[rows]])
