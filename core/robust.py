@@ -26,7 +26,7 @@ def median(x: np.ndarray) -> np.floating:
     k = n // 2
     part = np.partition(v, k)
     if np.isnan(part[k:]).any():  # NaNs sort last: none can be below the middle
-        return np.float64(np.nan)
+        return v.dtype.type(np.nan)
     if n % 2:
         return part[k : k + 1].mean()
     return np.mean([part[:k].max(), part[k]])

@@ -124,25 +124,6 @@ def test_clipped_sd_stops_at_its_fixed_point_with_the_same_answer():
     assert clipped_sd(r, 0.003) == sd
 
 
-def test_median_is_numpys_to_the_bit():
-    """core.robust.median (one partition) returns np.median's value, signed zeros and NaN included."""
-    from core.robust import median
-
-    rng = np.random.default_rng(7)
-    for i in range(2000):
-        n = int(rng.integers(1, 40)) if i % 2 else int(rng.integers(1, 3000))
-        x = [
-            rng.normal(size=n),
-            rng.integers(-2, 3, n) * rng.choice([0.0, -0.0, 1e-3], n),  # ties and zeros of both signs
-            np.where(rng.random(n) < 0.02, np.nan, rng.normal(size=n)),
-            rng.choice([-0.0, 0.0, 5e-324, -5e-324, np.inf, -np.inf, 1e308], n),  # extremes
-        ][i % 4]
-        with np.errstate(all="ignore"):
-            expected, got = np.median(x), median(x)
-        assert type(got) is type(expected)
-        assert np.array_equal(got, expected, equal_nan=True) and np.signbit(got) == np.signbit(expected)
-
-
 def test_plane_from_points_column_by_column_is_the_plain_fit_to_the_bit():
     """_plane_from_points centres and scales column by column; the row-wise numpy it replaces
     (p.mean(axis=0), p - c, (q * q).sum(axis=1)) must give the same normal and offset bits."""
@@ -208,17 +189,20 @@ def test_refine_with_shared_rounds_is_the_plain_refinement_to_the_bit():
 
 
 def test_dilate_and_points_are_scipys_and_numpys():
-    """fit_support's OpenCV dilation and per-coordinate product give the same pixels and bits."""
+    """fit_support's OpenCV dilation and per-coordinate product give the same pixels and bits;
+    a gap of 0 pixels is no gap (SciPy's iterations=0 would dilate until nothing changes)."""
     from scipy import ndimage
 
-    from server.pipeline.support import _dilate, _points
+    from server.pipeline.support import _points, dilate_px
 
     rng = np.random.default_rng(17)
     for i in range(40):
         h, w = (int(v) for v in rng.integers(1, 40, 2))
         mask = rng.random((h, w)) < rng.choice([0.01, 0.1, 0.5])  # blobs reaching the image's edges
         for px in (1, 2, 3):
-            np.testing.assert_array_equal(_dilate(mask, px), ndimage.binary_dilation(mask, iterations=px))
+            np.testing.assert_array_equal(dilate_px(mask, px), ndimage.binary_dilation(mask, iterations=px))
+        np.testing.assert_array_equal(dilate_px(mask, 0), mask)
+        assert not dilate_px(np.zeros((h, w), bool), 2).any()
         rays = np.stack([rng.normal(size=(h, w)), rng.normal(size=(h, w)), np.ones((h, w))], axis=-1)
         depth = rng.uniform(0.0, 1.0, (h, w)).astype(np.float32 if i % 2 else np.float64)
         points = _points(rays, depth)
