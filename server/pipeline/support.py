@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from core.camera import Intrinsics
 from core.errors import DegenerateGeometry
@@ -414,11 +413,13 @@ def _points(rays: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
     return points
 
 
-def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
-    """ndimage.binary_dilation(mask, iterations=px) of an (h, w) bool mask: px 4-connected steps,
-    by OpenCV for px >= 1 (many times faster; the same pixels, the outside counting as False)."""
-    if px < 1:  # SciPy's meaning: dilate until nothing changes
-        return ndimage.binary_dilation(mask, iterations=px)
+def dilate_px(mask: np.ndarray, px: int) -> np.ndarray:
+    """(h, w) bool mask grown by px 4-connected steps (the outside counting as False); the
+    mask itself for px <= 0. The pixels of ndimage.binary_dilation(mask, iterations=px) for
+    px >= 1, by OpenCV, which is many times faster; SciPy would read px = 0 as "until nothing
+    changes", which for a gap of 0 would leave no support at all."""
+    if px <= 0:
+        return mask.copy()
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     return cv2.dilate(mask.astype(np.uint8), cross, iterations=px).astype(bool)
 
@@ -448,7 +449,7 @@ def fit_support(
         points, points_s = _points(rays, cond.depth_m), _points(rays, cond.smooth_m)
     else:
         rays, points, points_s = fitted.rays, fitted.points_m, fitted.points_smooth_m
-    gap = _dilate(covered, params.gap_px) if covered.any() else covered
+    gap = dilate_px(covered, params.gap_px)
     support = cond.valid & ~gap
     fit_on = support
     if plate_fractions is not None:

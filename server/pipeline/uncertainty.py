@@ -39,7 +39,7 @@ from server.pipeline.heights import HeightField, fill_heights
 from server.pipeline.integral import Integral
 from server.pipeline.plate_rim import DepthScale
 from server.pipeline.shapes import Shaped
-from server.pipeline.support import Support
+from server.pipeline.support import Support, dilate_px
 
 M3_TO_ML = 1e6
 
@@ -147,7 +147,7 @@ def reference_noise(
         probe[py - wy0, px - wx0] = True
         weights = np.zeros(probe.shape)
         weights[py - wy0, px - wx0] = own[ys, xs]
-        hidden = ndimage.binary_dilation(probe, iterations=gap_px)
+        hidden = dilate_px(probe, gap_px)
         okw = ok[wy0:wy1, wx0:wx1]
         known = okw & ~hidden
         near = ndimage.distance_transform_edt(~probe) <= reach_px
