@@ -16,6 +16,7 @@ from scipy import ndimage
 
 from core.camera import Intrinsics
 from server.pipeline.align import area_fractions, share_outside_depth
+from server.pipeline.window import Window
 
 
 @dataclass(frozen=True)
@@ -68,19 +69,14 @@ def item_footprints(
     best = np.argmax(fractions, axis=0)
     labels = np.where(fractions.max(0) >= 0.5, best + 1, 0)
     relief = covered
-    rows, cols = np.flatnonzero(covered.any(axis=1)), np.flatnonzero(covered.any(axis=0))
-    if len(rows):
-        # The ring lies within ring_px of the covered pixels: found on their box grown by it.
-        reach = int(np.ceil(params.ring_px))
-        y0, y1 = max(rows[0] - reach, 0), min(rows[-1] + 1 + reach, h)
-        x0, x1 = max(cols[0] - reach, 0), min(cols[-1] + 1 + reach, w)
-        box = np.s_[y0:y1, x0:x1]
-        dist, (iy, ix) = ndimage.distance_transform_edt(~covered[box], return_indices=True)
-        ring = np.zeros((h, w), bool)
-        ring[box] = ~covered[box] & (dist <= params.ring_px)
-        nearest = best[box][iy, ix]
+    if covered.any():
+        # The ring lies within ring_px of the covered pixels: found in a window grown by it.
+        win = Window.around(covered, int(np.ceil(params.ring_px)))
+        dist, (iy, ix) = ndimage.distance_transform_edt(~win.crop(covered), return_indices=True)
+        ring_w = ~win.crop(covered) & (dist <= params.ring_px)
+        nearest = win.crop(best)[iy, ix]
         for k in range(K):
-            weights[k][box][ring[box] & (nearest == k)] = 1.0
-        relief = covered | ring
+            win.crop(weights[k])[ring_w & (nearest == k)] = 1.0
+        relief = covered | win.paste(ring_w, False)
     outside = np.array([share_outside_depth(m, depth, rgb) for m in masks])
     return Footprints(fractions, labels, weights, covered, relief, outside, params.ring_px)
