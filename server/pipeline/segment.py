@@ -67,6 +67,7 @@ from server.pipeline.detections import Detection, PendingSegmentation, ScoredSeg
 from server.pipeline.inputs import ItemHint
 from server.pipeline.masks import mask_box
 from server.pipeline.parallel import pool
+from server.pipeline.window import Window
 
 log = logging.getLogger(__name__)
 
@@ -407,19 +408,18 @@ class OnnxSegmenter:
                 continue
             prob = masks[i]
             resized = prob.shape != (h, w)
-            y0, y1, x0, x1 = 0, h, 0, w
+            win = Window(0, h, 0, w, (h, w))
             if resized:  # a model that gives masks on a coarser grid (the shipped one) or at its fixed size
-                prob, (y0, y1, x0, x1) = _upsampled(prob, (h, w), floor=min(self.mask_threshold, SEED_FLOOR))
+                prob, win = _upsampled(prob, (h, w), floor=min(self.mask_threshold, SEED_FLOOR))
             # Outside the upsampled window prob is 0, below a mask_threshold > 0 (which windows).
-            inner = prob[y0:y1, x0:x1] >= self.mask_threshold
+            inner = win.crop(prob) >= self.mask_threshold
             area = int(np.count_nonzero(inner))
             if area < max(self.min_area_px, 1):
                 continue
-            mask = np.zeros((h, w), bool)
-            mask[y0:y1, x0:x1] = inner
+            mask = win.paste(inner, False)
             if resized:
                 bx0, by0, bx1, by1 = mask_box(inner)
-                box = (bx0 + x0, by0 + y0, bx1 + x0, by1 + y0)
+                box = (bx0 + win.x0, by0 + win.y0, bx1 + win.x0, by1 + win.y0)
             else:
                 x0, y0, x1, y1 = (float(v) for v in boxes[i])
                 box = (min(max(x0, 0.0), w), min(max(y0, 0.0), h), min(max(x1, 0.0), w), min(max(y1, 0.0), h))
@@ -512,18 +512,16 @@ def upsample_probabilities(prob: np.ndarray, size: tuple[int, int], floor: float
     return _upsampled(prob, size, floor)[0]
 
 
-def _upsampled(
-    prob: np.ndarray, size: tuple[int, int], floor: float = 0.0
-) -> tuple[np.ndarray, tuple[int, int, int, int]]:
-    """upsample_probabilities, and the window (y0, y1, x0, x1) of the output outside which it is 0."""
+def _upsampled(prob: np.ndarray, size: tuple[int, int], floor: float = 0.0) -> tuple[np.ndarray, Window]:
+    """upsample_probabilities, and the window of the output outside which it is 0."""
     h, w = prob.shape
     sy, sx = size[0] // h, size[1] // w
     if floor <= 0.0 or (sy * h, sx * w) != tuple(size):
-        return _sigmoid_resized(prob, size), (0, size[0], 0, size[1])
+        return _sigmoid_resized(prob, size), Window(0, size[0], 0, size[1], tuple(size))
     near = prob >= 0.5 * floor
     out = np.zeros(size, np.float32)
     if not near.any():
-        return out, (0, 0, 0, 0)
+        return out, Window(0, 0, 0, 0, tuple(size))
     rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
     pad = 2  # cells; the window's outermost output cells (clamped at its edge) are dropped
     r0, r1 = max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad)
@@ -533,7 +531,7 @@ def _upsampled(
     )
     y0, x0 = (r0 + (r0 > 0)) * sy, (c0 + (c0 > 0)) * sx
     out[y0 : y0 + up.shape[0], x0 : x0 + up.shape[1]] = up
-    return out, (y0, y0 + up.shape[0], x0, x0 + up.shape[1])
+    return out, Window(y0, y0 + up.shape[0], x0, x0 + up.shape[1], tuple(size))
 
 
 def _sigmoid_resized(
