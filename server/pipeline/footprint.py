@@ -26,6 +26,13 @@ class FootprintParams:
 
     ring_px: int = 2
 
+    def __post_init__(self) -> None:
+        # Later stages dilate by ring_px, and scipy dilates without end for 0 iterations.
+        if self.ring_px < 1:
+            raise ValueError(
+                f"ring_px must be >= 1 (the sensor's smoothing reaches at least a pixel), got {self.ring_px}"
+            )
+
 
 @dataclass(frozen=True)
 class Footprints:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy import ndimage
 
 from core.camera import Intrinsics
@@ -41,3 +42,8 @@ def test_the_ring_found_on_the_items_box_is_the_whole_images():
             assert np.array_equal(fp.weights[k][ring], near[ring].astype(float))
             share = fp.fractions[k][fp.covered] / fp.fractions.sum(0)[fp.covered]
             assert np.array_equal(fp.weights[k][fp.covered], share)
+
+
+def test_a_ring_narrower_than_a_pixel_is_refused():
+    with pytest.raises(ValueError, match="ring_px must be >= 1"):
+        FootprintParams(ring_px=0)
