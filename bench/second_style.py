@@ -12,9 +12,13 @@ camera of another field of view (the style's docstring). Printed, class-agnostic
   segmenter's masks and plates, over the items both measure, and counting the segmenter's
   misses as 100 % errors;
 - with the items named (each a free-text food the model cannot name, as a participant types
-  it) and with a tap on each (its mask's innermost point): recall after
+  it), named by a real food of the item's colour (COLOUR_NAMES: what a participant would call a
+  food that looks so; the style's teal has no such food and keeps a name that says no colour),
+  and with a tap on each (its mask's innermost point): recall after
   server.pipeline.prompts.assign_named_items, and the volume MAPE of the named items, beside
-  the true masks' MAPE on the same items.
+  the true masks' MAPE on the same items. The colour-named run checks the pairing by colour
+  (server.pipeline.appearance) under this style's light, shading and segmentation; whether the
+  table's colours are those of real foods only real photos can tell.
 """
 
 from __future__ import annotations
@@ -34,6 +38,19 @@ from bench.machine import describe  # noqa: E402
 from bench.results_doc import records  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+# A food a participant could name for each of the style's palette colours (client_sim.heldout_style).
+COLOUR_NAMES = {
+    "green": "peas",
+    "yellow": "sweet corn",
+    "purple": "red cabbage",
+    "orange": "carrots",
+    "blue": "blueberries",
+    "brown": "bread",
+    "red": "tomatoes",
+    "cream": "rice",
+    "dark brown": "brownie",
+    "teal": "mystery dish",
+}
 
 
 def hull(mask: np.ndarray) -> np.ndarray:
@@ -80,8 +97,9 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
     known = {x for x in seg.labels[1:] if x not in seg.reference_classes and x != GENERIC_FOOD}
     rng = np.random.default_rng(seed)
     food_rec, ref_rec = [], []
-    err = {"true": [], "seg": [], "seg_miss100": [], "named": [], "tapped": [], "named_true": [], "tapped_true": []}
-    named_hits = {"named": 0, "tapped": 0}
+    modes = ("named", "coloured", "tapped")
+    err = {"true": [], "seg": [], "seg_miss100": [], **{m: [] for m in modes}, **{f"{m}_true": [] for m in modes}}
+    named_hits, wrong = dict.fromkeys(modes, 0), dict.fromkeys(modes, 0)
     n_items, t0, seg_ms = 0, time.time(), []
     for _ in range(n):
         cap, square = heldout_capture(rng)
@@ -121,10 +139,15 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
                 err["seg"].append(e_seg)
             if np.isfinite(e_true):
                 err["seg_miss100"].append(e_seg if np.isfinite(e_seg) else 1.0)
-        for mode in ("named", "tapped"):
+        for mode in modes:
             named = [
-                NamedItem(k, None, f"food {k}", point=inner_point(m) if mode == "tapped" else None)
-                for k, m in enumerate(gt)
+                NamedItem(
+                    k,
+                    None,
+                    COLOUR_NAMES[it["colour"]] if mode == "coloured" else f"food {k}",
+                    point=inner_point(m) if mode == "tapped" else None,
+                )
+                for k, (m, it) in enumerate(zip(gt, items))
             ]
             a = assign_named_items(
                 named,
@@ -138,8 +161,11 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
             order = sorted(masks)
             ml = volumes(inputs, [masks[k] for k in order], [None] * len(order), [d.mask for d in out.references])
             for j, k in enumerate(order):
-                if (masks[k] & gt[k]).sum() / max((masks[k] | gt[k]).sum(), 1) >= 0.5:
+                ious = [(masks[k] & g).sum() / max((masks[k] | g).sum(), 1) for g in gt]
+                if ious[k] >= 0.5:
                     named_hits[mode] += 1
+                elif max(ious) >= 0.5:
+                    wrong[mode] += 1  # another item's food, named as this one
                 e = abs(ml[j] - truth_ml[k]) / truth_ml[k]
                 e_true = abs(true_ml[k] - truth_ml[k]) / truth_ml[k]
                 if np.isfinite(e):
@@ -167,9 +193,14 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
         f"segmenter {mape(err['seg']):.1f} % (gap {mape(err['seg']) - mape(err['true']):+.1f} points); "
         f"segmenter counting misses as 100 %: {mape(err['seg_miss100']):.1f} % over {len(err['seg_miss100'])}"
     )
-    for mode, what in (("named", "named (free text, no tap)"), ("tapped", "named with a tap on each")):
+    for mode, what in (
+        ("named", "named (free text, no tap)"),
+        ("coloured", "named by a food of their colour (no tap)"),
+        ("tapped", "named with a tap on each"),
+    ):
         print(
-            f"  items {what}: recall@0.5 {named_hits[mode] / max(n_items, 1):.3f}, volume MAPE {mape(err[mode]):.1f} % "
+            f"  items {what}: recall@0.5 {named_hits[mode] / max(n_items, 1):.3f}, on another item's food "
+            f"{wrong[mode]}, volume MAPE {mape(err[mode]):.1f} % "
             f"over {len(err[mode])} measured (true masks on the same items: {mape(err[f'{mode}_true']):.1f} %)"
         )
 

@@ -18,9 +18,9 @@ neither's look, so a segmenter's figures on it say how it does on a renderer it 
 `heldout_capture(rng)` returns a client_sim SimCapture (depth from client_sim.depth, ARKit
 format), whose rgb is this style's, plus whether its plate is square (whose declared diameter
 means nothing, so the capture carries reference type "none").
-Truth: `truth["items"]` (label "food" and the solid's name in `shape`, volume_ml = envelope,
-none has undercuts except the balls, whose envelope is given separately) and the plate as the
-reference, as in the simulator.
+Truth: `truth["items"]` (label "food", the solid's name in `shape` and its palette colour's in
+`colour`, volume_ml = envelope, none has undercuts except the balls, whose envelope is given
+separately) and the plate as the reference, as in the simulator.
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ PALETTE = np.array(
         [0.45, 0.70, 0.65],  # teal
     ]
 )
+PALETTE_NAMES = ("green", "yellow", "purple", "orange", "blue", "brown", "red", "cream", "dark brown", "teal")
 PLATE_COLOURS = np.array(
     [[0.20, 0.22, 0.25], [0.95, 0.60, 0.70], [0.70, 0.85, 0.60], [0.98, 0.98, 0.98], [0.25, 0.25, 0.55]]
 )
@@ -157,7 +158,8 @@ def build_heldout_scene(rng: np.random.Generator) -> tuple[SimScene, bool]:
         else:
             continue
         placed.append((cx, cy, r))
-        mat = add(_material("food", PALETTE[int(rng.integers(len(PALETTE)))] * rng.uniform(0.85, 1.1)))
+        colour = int(rng.integers(len(PALETTE)))
+        mat = add(_material("food", PALETTE[colour] * rng.uniform(0.85, 1.1)))
         fp, v, env, kind = _food(rng, cx, cy, thick, r, k, mat)
         prims += fp
         items.append(
@@ -170,6 +172,7 @@ def build_heldout_scene(rng: np.random.Generator) -> tuple[SimScene, bool]:
                 "mask_index": len(items) + 1,
                 "pieces": 1,
                 "shape": kind,
+                "colour": PALETTE_NAMES[colour],
             }
         )
         for p in fp:

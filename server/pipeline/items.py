@@ -4,7 +4,7 @@ Supplied masks (the `masks` part) are authoritative: item k is the pixels of val
 by the client's items[k-1]. Without them the segmenter finds the food items and, apart from
 them, the plates and bowls. The participant's words are authoritative too: when the capture's
 `items` name the foods, the segmenter's instances are assigned to them (prompts.py: by a tap or
-box, by the model's class probability where it knows the food, by elimination), each named item
+box, by the model's class probability where it knows the food, by colour, by elimination), each named item
 keeps its own label and food, a named item that cannot be found is reported with a warning that
 says how to recapture, and instances nobody named are reported as the segmenter's own. Item k
 is items[k-1] of the capture (segmenter items the participant did not name come after), so
@@ -135,7 +135,9 @@ class PendingItems:
         return self._done
 
 
-def start_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> PendingItems:
+def start_items(
+    inputs: CaptureInputs, segmenter: Segmenter | None, describe: DescribeFood | None = None
+) -> PendingItems:
     """The segment stage, returned as soon as the segmenter's re-cuts are under way (a segmenter
     with `segment_started`, no named items); otherwise find_items, whole."""
     if inputs.masks is None and not _named_any(inputs) and hasattr(segmenter, "segment_started"):
@@ -147,11 +149,12 @@ def start_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> PendingIt
             finish=lambda: _found(pending.result().segmentation, version),
             cancel=pending.cancel,
         )
-    return PendingItems.done(find_items(inputs, segmenter), inputs.rgb.shape[:2])
+    return PendingItems.done(find_items(inputs, segmenter, describe), inputs.rgb.shape[:2])
 
 
-def find_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> FoundItems:
-    """The segment stage. ModelError when the capture has no masks and no segmenter is loaded."""
+def find_items(inputs: CaptureInputs, segmenter: Segmenter | None, describe: DescribeFood | None = None) -> FoundItems:
+    """The segment stage. ModelError when the capture has no masks and no segmenter is loaded.
+    describe : a table food's description, for named items given by ndb_number or fdc_id."""
     if inputs.masks is not None:
         present = sorted(int(k) for k in np.unique(inputs.masks) if k > 0)
         items = []
@@ -166,7 +169,7 @@ def find_items(inputs: CaptureInputs, segmenter: Segmenter | None) -> FoundItems
             "'masks' PNG, or install the ONNX model at FOODVOL_MODEL_PATH and restart"
         )
     if _named_any(inputs):
-        return _named(inputs, segmenter)
+        return _named(inputs, segmenter, describe)
     return _found(segmenter.segment(inputs.rgb, inputs.items), getattr(segmenter, "model_version", None))
 
 
@@ -189,7 +192,23 @@ def _found(seg: Segmentation, model_version: str | None) -> FoundItems:
     )
 
 
-def _named(inputs: CaptureInputs, segmenter: Segmenter) -> FoundItems:
+# A nutrient-table food's description from its ndb_number and fdc_id (None when not found).
+DescribeFood = Callable[[str | None, int | None], str | None]
+
+
+def _name(hint: ItemHint, describe: DescribeFood | None) -> str:
+    """What the participant called the food: their words, or the nutrient table's description
+    (which appearance.py reads the food's colours from)."""
+    if hint.label:
+        return hint.label
+    if (hint.ndb_number or hint.fdc_id is not None) and describe is not None and not (hint.point or hint.box):
+        description = describe(hint.ndb_number, hint.fdc_id)
+        if description:
+            return description
+    return f"NDB {hint.ndb_number}" if hint.ndb_number else f"FDC {hint.fdc_id}" if hint.fdc_id else ""
+
+
+def _named(inputs: CaptureInputs, segmenter: Segmenter, describe: DescribeFood | None = None) -> FoundItems:
     """The segmenter's instances assigned to the participant's named items (prompts.py)."""
     if hasattr(segmenter, "segment_scored"):
         scored = segmenter.segment_scored(inputs.rgb, inputs.items)
@@ -201,7 +220,7 @@ def _named(inputs: CaptureInputs, segmenter: Segmenter) -> FoundItems:
         NamedItem(
             index=i,
             label=h.label,
-            name=h.label or (f"NDB {h.ndb_number}" if h.ndb_number else f"FDC {h.fdc_id}" if h.fdc_id else ""),
+            name=_name(h, describe),
             point=h.point,
             box=h.box,
         )
@@ -221,7 +240,12 @@ def _named(inputs: CaptureInputs, segmenter: Segmenter) -> FoundItems:
             items.append(Item(empty, i + 1, hint.label, None, (0.0, 0.0, 0.0, 0.0), hint, True, (missing[i],)))
             continue
         d = a.detection
-        how = () if a.source in ("point", "box", "class") else (f"found by {a.source}",)
+        how = {
+            "point": (),
+            "box": (),
+            "class": (),
+            "appearance": ("found by its colour, not a tap: tap it (`point`) to be sure",),
+        }.get(a.source, (f"found by {a.source}",))
         label = hint.label or (d.label if d.label != GENERIC_FOOD else None)
         score = float(d.score) if np.isfinite(d.score) else None
         items.append(Item(d.mask, i + 1, label, score, mask_box(d.mask), hint, True, how))

@@ -29,6 +29,12 @@ participant's named items, in this order of evidence:
        table row) gets the one instance the model calls generic "food" (or cannot name) when
        there is exactly one such item and one such instance, and otherwise none: several
        unnamed foods cannot be told apart without a tap;
+    3c. the items still without an instance whose names say a colour (server.pipeline.appearance:
+       rice is white, broccoli green) get the instance of that colour, when one pairing of
+       names and instances is clearly better than any other (source "appearance"); two foods
+       of one colour stay apart; a named food of a colour no instance shows, when the plates
+       and bowls found hold one region of that colour no instance covers, is cut there as if
+       tapped at its middle (source "appearance");
     4. when exactly one named item and one instance are left, they are paired by elimination
        (source "elimination", flagged so the pipeline can say so).
 Nothing is relabelled silently: every assignment says its source and probability, an item
@@ -47,12 +53,22 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from core.food_classes import GENERIC_FOOD
+from server.pipeline.appearance import colour_distance, colour_region, expected_colours, instance_colour
 from server.pipeline.detections import Detection
 from server.pipeline.masks import mask_box
 from server.pipeline.tap_cut import cut_at_tap, grabcut, others_mask, pixel_at, rim_band, share_contested
 
 Point = tuple[float, float]
 Box = tuple[float, float, float, float]
+
+# CIELAB units (appearance.colour_distance): a food's colour under other light and cooking stays
+# within COLOUR_MAX_DISTANCE of the table's; a pairing by colour needs every other pairing to be
+# COLOUR_MARGIN worse, several times the difference the eye can just see.
+COLOUR_MAX_DISTANCE = 40.0
+COLOUR_MARGIN = 12.0
+# A single pixel's colour is noisier than an instance's median, and a region found by colour
+# alone has nothing else to confirm it: its pixels must lie closer to the food's colour.
+REGION_MAX_DISTANCE = 25.0
 
 
 @dataclass(frozen=True)
@@ -79,9 +95,9 @@ class Assigned:
 
     detection : the segmenter's instance (or the prompt's cut, label = the named item's label
         or GENERIC_FOOD); detection_index : its index in the segmentation's items, None for a cut
-    source : "point", "box", "prompt", "class" or "elimination"
+    source : "point", "box", "prompt", "class", "appearance" or "elimination"
     probability : the model's probability for the named food on that instance (class), 1.0
-        for a tap inside its mask, NaN where no probability applies (prompt cut, elimination)
+        for a tap inside its mask, NaN where no probability applies (prompt cut, appearance, elimination)
     """
 
     item: NamedItem
@@ -355,6 +371,37 @@ def _holds(mask: np.ndarray, point: Point) -> bool:
     return bool(mask[y, x])
 
 
+def _by_colour(
+    named: Sequence[NamedItem],
+    free: Sequence[tuple[int, Detection]],
+    rgb: np.ndarray,
+    *,
+    max_distance: float = COLOUR_MAX_DISTANCE,
+    margin: float = COLOUR_MARGIN,
+) -> list[tuple[NamedItem, int]]:
+    """Named items paired with free instances by colour (server.pipeline.appearance): the pairs of
+    the assignment of least total colour distance whose distance is at most max_distance and
+    for which forbidding that one pair costs every other assignment at least `margin` more.
+    Items whose name says no colour take no part; two foods of one colour are never told apart."""
+    wanted = [(it, c) for it in named if (c := expected_colours(it.name or it.label)) is not None]
+    seen = [(k, c) for k, d in free if (c := instance_colour(rgb, d.mask)) is not None]
+    if not wanted or not seen:
+        return []
+    cost = np.array([[colour_distance(e, c) for _, c in seen] for _, e in wanted])
+    rows, cols = linear_sum_assignment(cost)
+    best = cost[rows, cols].sum()
+    sure = []
+    for i, j in zip(rows, cols):
+        if cost[i, j] > max_distance:
+            continue
+        without = cost.copy()
+        without[i, j] = 1e6
+        r2, c2 = linear_sum_assignment(without)
+        if without[r2, c2].sum() - best >= margin:
+            sure.append((wanted[i][0], seen[j][0]))
+    return sure
+
+
 def _recapture(item: NamedItem, why: str) -> str:
     name = item.name or item.label or f"item {item.index}"
     return (
@@ -385,7 +432,8 @@ def assign_named_items(
     min_probability : smallest class probability that pairs an item by class
     probabilities : optional (K, H, W) float32 raw instance probabilities for prompt cuts
     references : (H, W) bool masks of the plates and bowls found; their rim bands are known
-        not to be food when a tapped item is re-cut
+        not to be food when a tapped item is re-cut, and a named food the segmenter missed is
+        looked for on them by its colour
     """
     if class_scores is None:
         class_scores = [{d.label: d.score} for d in items]
@@ -396,10 +444,12 @@ def assign_named_items(
     missing: list[Unassigned] = []
     shape = items[0].mask.shape if items else (rgb.shape[:2] if rgb is not None else None)
 
-    def cut(item: NamedItem, source: str) -> bool:
+    def cut(item: NamedItem, source: str, point: Point | None = None) -> bool:
+        """A mask cut at the item's prompt (or at `point`, where its colour was found)."""
         if rgb is None:
             return False
-        m = mask_from_prompt(rgb, point=item.point, box=item.box, probabilities=probabilities)
+        at = item.point if point is None else point
+        m = mask_from_prompt(rgb, point=at, box=item.box, probabilities=probabilities)
         if m is None:
             return False
         # masks stay exclusive: a cut never takes the pixels of a food the segmenter found, nor
@@ -473,6 +523,31 @@ def assign_named_items(
         p = float(class_scores[k].get(GENERIC_FOOD, items[k].score))
         taken.add(k)
         result[unnamed_items[0].index] = Assigned(unnamed_items[0], items[k], k, "class", p)
+    # 3c: the rest by their colours, where one pairing is clearly the best
+    if rgb is not None:
+        for i, k in _by_colour(
+            [it for it in named if it.index not in result and it.point is None and it.box is None],
+            [(k, items[k]) for k in range(len(items)) if k not in taken],
+            rgb,
+        ):
+            taken.add(k)
+            result[i.index] = Assigned(i, items[k], k, "appearance", float("nan"))
+        # 3d: a food the segmenter missed, cut where its colour is on the dishes (and only there)
+        if len(references):
+            for it in named:
+                if it.index in result or it.point is not None or it.box is not None:
+                    continue
+                expected = expected_colours(it.name or it.label)
+                if expected is None:
+                    continue
+                within = np.zeros(rgb.shape[:2], bool)
+                for r in references:
+                    within |= r
+                for d in list(items) + [a.detection for a in result.values() if a.detection_index is None]:
+                    within &= ~d.mask
+                at = colour_region(rgb, expected, within, max_distance=REGION_MAX_DISTANCE, min_area_px=200)
+                if at is not None:
+                    cut(it, "appearance", at)
     # 4: elimination
     rest = [it for it in named if it.index not in result and it.point is None and it.box is None]
     free = [k for k in range(len(items)) if k not in taken]

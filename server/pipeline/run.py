@@ -55,7 +55,7 @@ from server.pipeline.footprint import FootprintParams, Footprints, item_footprin
 from server.pipeline.heights import HeightParams, height_field
 from server.pipeline.inputs import CaptureInputs
 from server.pipeline.integral import IntegralParams, integrate
-from server.pipeline.items import FoundItems, Item, PendingItems, Segmenter, start_items
+from server.pipeline.items import DescribeFood, FoundItems, Item, PendingItems, Segmenter, start_items
 from server.pipeline.layout import at_position, item_positions_mm
 from server.pipeline.nutrition import FoodResolver, item_result
 from server.pipeline.plate_rim import DepthScale, ScaleParams, plate_scale, with_known_scale
@@ -133,7 +133,9 @@ def run_pipeline(
 
     with timer("segment"):
         pending = (
-            start_items(inputs, segmenter) if found is None else PendingItems.done(found, (rgb_i.height, rgb_i.width))
+            start_items(inputs, segmenter, _describer(foods))
+            if found is None
+            else PendingItems.done(found, (rgb_i.height, rgb_i.width))
         )
     try:
         if inputs.reference.type == "bowl" or inputs.depth_m is None:
@@ -378,6 +380,18 @@ def _item_rng(item: Item) -> np.random.Generator:
     """A generator seeded by the item's own mask, so that its volume does not depend on the
     other items of the capture or the order they are measured in."""
     return np.random.default_rng(zlib.crc32(np.packbits(item.mask).tobytes()))
+
+
+def _describer(foods: FoodResolver | None) -> DescribeFood | None:
+    """A table food's description by ndb_number or fdc_id, for the segment stage to read its colour."""
+    if foods is None:
+        return None
+
+    def describe(ndb_number: str | None, fdc_id: int | None) -> str | None:
+        food = foods.resolve(None, ndb_number, fdc_id)
+        return None if food is None else food.description
+
+    return describe
 
 
 def _items(pending: PendingItems, timer: _Timer) -> FoundItems:

@@ -66,3 +66,38 @@ def test_a_named_item_that_is_not_found_is_reported_with_how_to_recapture():
     assert all("tap" in w or "point" in w or "recapture" in w or "retake" in w for i in missing for w in i.warnings)
     # The order of the participant's list is kept: item k is items[k-1].
     assert [i.mask_index for i in found.items[:3]] == [1, 2, 3]
+
+
+class TwoUnnamed:
+    """A segmenter that finds a red and a green food and can name neither."""
+
+    model_version = "two-unnamed-1"
+    labels = ("__background__", "rice", "plate", "food")
+
+    def segment(self, rgb, hints):
+        return Segmentation(
+            items=tuple(Detection("food", 0.8, (x - 20.0, 100.0, x + 20.0, 140.0), _disc(x, 120)) for x in (80, 240)),
+            model_version=self.model_version,
+        )
+
+
+def test_table_foods_named_without_a_tap_are_told_apart_by_their_colours():
+    img = np.full((240, 320, 3), 200, np.uint8)
+    img[_disc(80, 120)] = (205, 45, 40)
+    img[_disc(240, 120)] = (95, 165, 70)
+    table = {"11529": "Tomatoes, red, ripe, raw, year round average", "11304": "Peas, green, raw"}
+    asked = []
+
+    def describe(ndb_number, fdc_id):
+        asked.append(ndb_number)
+        return table.get(ndb_number)
+
+    inputs = CaptureInputs(
+        rgb=img, rgb_intrinsics=K, items=(ItemHint(ndb_number="11304"), ItemHint(ndb_number="11529"))
+    )
+    peas, tomato = find_items(inputs, TwoUnnamed(), describe).items
+    assert peas.mask[120, 240] and tomato.mask[120, 80] and sorted(asked) == ["11304", "11529"]
+    assert all(i.named and any("colour" in w and "point" in w for w in i.warnings) for i in (peas, tomato))
+    # Without the table's descriptions the numbers say nothing of colour: both reported, not guessed.
+    unnamed = find_items(inputs, TwoUnnamed()).items
+    assert not unnamed[0].mask.any() and not unnamed[1].mask.any()

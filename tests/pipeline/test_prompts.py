@@ -92,21 +92,22 @@ def test_an_item_the_segmenter_missed_is_cut_from_its_tap_or_reported():
     # Without the image no cut is possible: the item is reported with a way to recapture.
     a = assign_named_items([NamedItem(0, None, "peas", point=(210, 130))], items, None, None, known_labels={"rice"})
     assert not a.assigned and "point" in a.unassigned[0].warning and a.unclaimed == (0,)
-    # Two unnamed candidates for one free-text item and no evidence: nothing is guessed.
+    # Two unnamed candidates for one free-text item whose name says no colour: nothing is guessed.
     two = [det("rice", 0.8, red), det("rice", 0.7, green)]
-    a = assign_named_items([NamedItem(0, None, "peas")], two, None, img, known_labels={"rice"})
+    a = assign_named_items([NamedItem(0, None, "tempeh")], two, None, img, known_labels={"rice"})
     assert not a.assigned and len(a.unassigned) == 1
 
 
 def test_two_unnamed_foods_are_not_guessed_apart():
     img, red, green = scene(np.random.default_rng(3))
     items = [det(GENERIC_FOOD, 0.8, red), det(GENERIC_FOOD, 0.7, green)]
-    named = [NamedItem(0, None, "lentils"), NamedItem(1, None, "peas")]
+    named = [NamedItem(0, None, "tempeh"), NamedItem(1, None, "seitan")]
     a = assign_named_items(named, items, None, img, known_labels={"rice"})
-    # nothing tells lentils from peas: both are reported (tap to assign), both instances stay the segmenter's
+    # names that say no colour: nothing tells them apart, both are reported (tap to assign), both
+    # instances stay the segmenter's
     assert not a.assigned and len(a.unassigned) == 2 and a.unclaimed == (0, 1)
     a = assign_named_items(
-        [named[0], NamedItem(1, None, "peas", point=(210, 130))], items, None, img, known_labels={"rice"}
+        [named[0], NamedItem(1, None, "seitan", point=(210, 130))], items, None, img, known_labels={"rice"}
     )
     assert [(x.item.index, x.detection_index, x.source) for x in a.assigned] == [(0, 0, "class"), (1, 1, "point")]
 
@@ -146,3 +147,54 @@ def test_a_tap_picks_the_instance_under_the_pixel_holding_it():
     probs = np.stack([left.astype(np.float32), right.astype(np.float32)])
     assert np.array_equal(mask_from_prompt(img, point=(159.6, 120.0), probabilities=probs), right)
     assert np.array_equal(mask_from_prompt(img, point=(159.4, 120.0), probabilities=probs), left)
+
+
+def test_named_foods_are_told_apart_by_their_colours():
+    img, red, green = scene(np.random.default_rng(4))
+    items = [det(GENERIC_FOOD, 0.8, red), det(GENERIC_FOOD, 0.7, green)]
+    for names in (["peas", "Tomatoes, red, ripe, raw"], ["Tomatoes, red, ripe, raw", "peas"]):
+        named = [NamedItem(i, None, n) for i, n in enumerate(names)]
+        a = assign_named_items(named, items, None, img, known_labels={"rice"})
+        got = {x.item.name: x.detection_index for x in a.assigned}
+        assert got == {"peas": 1, "Tomatoes, red, ripe, raw": 0}
+        assert {x.source for x in a.assigned} == {"appearance"} and not a.unassigned
+    # One named food, two instances: the one of its colour; and a colour neither shows pairs with none.
+    a = assign_named_items([NamedItem(0, None, "broccoli")], items, None, img, known_labels={"rice"})
+    assert [(x.detection_index, x.source) for x in a.assigned] == [(1, "appearance")] and a.unclaimed == (0,)
+    a = assign_named_items([NamedItem(0, None, "blueberries")], items, None, img, known_labels={"rice"})
+    assert not a.assigned and len(a.unassigned) == 1
+
+
+def test_two_foods_of_one_colour_are_not_told_apart_by_it():
+    img, red, green = scene(np.random.default_rng(5))
+    img[red] = img[green].mean(axis=0).astype(np.uint8)  # both discs green now
+    items = [det(GENERIC_FOOD, 0.8, red), det(GENERIC_FOOD, 0.7, green)]
+    named = [NamedItem(0, None, "peas"), NamedItem(1, None, "green beans")]
+    a = assign_named_items(named, items, None, img, known_labels={"rice"})
+    assert not a.assigned and len(a.unassigned) == 2
+    # with a tap on one, the other is the one left
+    named[0] = NamedItem(0, None, "peas", point=(210, 130))
+    a = assign_named_items(named, items, None, img, known_labels={"rice"})
+    assert [(x.item.index, x.detection_index) for x in a.assigned] == [(0, 1), (1, 0)]
+
+
+def test_a_named_food_the_segmenter_missed_is_cut_where_its_colour_is_on_the_plate():
+    img, red, green = scene(np.random.default_rng(6))
+    plate = disc(240, 320, 160, 120, 110)
+    items = [det(GENERIC_FOOD, 0.8, red)]  # the green food was missed
+    named = [NamedItem(0, None, "tomato"), NamedItem(1, None, "Peas, green, frozen, cooked")]
+    a = assign_named_items(named, items, None, img, known_labels={"rice"}, references=[plate])
+    got = {x.item.index: x for x in a.assigned}
+    assert got[0].detection_index == 0 and got[0].source == "appearance"
+    assert got[1].detection_index is None and got[1].source == "appearance" and iou(got[1].detection.mask, green) > 0.9
+    assert not (got[1].detection.mask & red).any() and not a.unassigned
+    # Not looked for off the dishes, nor for a colour the plate itself shows (white rice on a white plate).
+    a = assign_named_items(named, items, None, img, known_labels={"rice"})
+    assert [x.item.index for x in a.assigned] == [0] and len(a.unassigned) == 1
+    a = assign_named_items([NamedItem(0, None, "rice")], [], None, img, known_labels=set(), references=[plate])
+    assert not a.assigned and len(a.unassigned) == 1
+    # Two regions of the colour: which one is the food? None is cut.
+    two_green = img.copy()
+    two_green[disc(240, 320, 120, 110, 30)] = img[green].mean(axis=0).astype(np.uint8)
+    a = assign_named_items(named[1:], [], None, two_green, known_labels=set(), references=[plate])
+    assert not a.assigned

@@ -1,0 +1,56 @@
+"""A food's expected colours from its name, and an instance's colour."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from server.pipeline.appearance import colour_distance, expected_colours, instance_colour
+
+
+def lab(rgb):
+    px = np.array(rgb, np.float32).reshape(1, 1, 3) / 255.0
+    return cv2.cvtColor(px, cv2.COLOR_RGB2LAB).reshape(3)
+
+
+def test_names_as_participants_type_them_and_as_the_nutrient_table_writes_them():
+    white, green, red = (235, 230, 215), (90, 140, 60), (210, 40, 35)
+    for name, colour in [
+        ("rice", white),
+        ("Rice, white, long-grain, regular, enriched, cooked", white),
+        ("green beans", green),
+        ("Beans, snap, green, cooked, boiled, drained", green),  # every word present, any order
+        ("Peppers, sweet, red, raw", red),  # the colour the name says, not every pepper's
+        ("orange pepper", None),  # the pepper is the food, not the orange
+    ]:
+        expected = expected_colours(name)
+        assert expected is not None, name
+        if colour is not None:
+            assert len(expected) == 1 and colour_distance(expected, lab(colour)) < 3, name
+    assert len(expected_colours("orange pepper")) == 3  # red, green and yellow peppers: all of them
+    assert expected_colours("tomatoes") is not None and expected_colours("strawberries") is not None  # plurals
+    # the longer phrase wins: mashed potato is paler than a boiled one
+    assert colour_distance(expected_colours("Potatoes, mashed"), lab((238, 222, 180))) < 3
+    assert colour_distance(expected_colours("potatoes"), lab((225, 205, 150))) < 3
+    for unknown in ("food 3", "", None, "tempeh", "soup"):
+        assert expected_colours(unknown) is None, unknown
+
+
+def test_an_instance_colour_is_its_inner_pixels_median():
+    rgb = np.zeros((60, 60, 3), np.uint8)
+    mask = np.zeros((60, 60), bool)
+    mask[10:50, 10:50] = True
+    rgb[mask] = (60, 160, 50)
+    rgb[10, 10:50] = (255, 255, 255)  # a bright edge row, blended with the plate
+    seen = instance_colour(rgb, mask)
+    assert np.allclose(seen, lab((60, 160, 50)), atol=0.5)
+    assert instance_colour(rgb, np.zeros((60, 60), bool)) is None
+    tiny = np.zeros((60, 60), bool)
+    tiny[30, 30] = True  # too small to erode: all its pixels
+    assert np.allclose(instance_colour(rgb, tiny), lab((60, 160, 50)), atol=0.5)
+
+
+def test_distance_is_to_the_nearest_expected_colour_with_lightness_counted_half():
+    expected = np.array([[50.0, 0.0, 0.0], [80.0, 20.0, 0.0]])
+    assert colour_distance(expected, np.array([60.0, 0.0, 0.0])) == 5.0
+    assert colour_distance(expected, np.array([80.0, 23.0, 4.0])) == 5.0
