@@ -24,9 +24,12 @@ import numpy as np
 RGB = tuple[int, int, int]
 
 # (phrases, colours): a phrase matches a name holding all its words (singular or plural, any
-# order, as nutrient-table descriptions put them: "Beans, snap, green"); the phrase with the
-# most words wins, then the one whose first word comes first in the name. When the name says
-# one of the colours' keys ("Peppers, sweet, red"), only that colour is expected.
+# order, as nutrient-table descriptions put them: "Beans, snap, green"); a phrase inside a
+# longer one that matches counts as the longer ("sweet potato", not "potato"). A name holding
+# several foods expects the colours of each: word order does not say which food it is ("egg
+# noodles" and "carrot cake" are named last, "Noodles, egg" and "Fish, salmon" first or second),
+# and a broader expectation only makes a pairing less sure. When the name says one of a food's
+# colours' keys ("Peppers, sweet, red"), only that colour is expected of that food.
 _TABLE: tuple[tuple[tuple[str, ...], dict[str, RGB]], ...] = (
     # grains and starches
     (("rice",), {"white": (235, 230, 215)}),
@@ -108,6 +111,9 @@ _TABLE: tuple[tuple[tuple[str, ...], dict[str, RGB]], ...] = (
 _WORD = re.compile(r"[a-z]+")
 # Colour words that also name a food: in "orange pepper" the pepper is the food.
 _COLOUR_FOODS = frozenset({"orange"})
+# Dishes whose look the foods in their name do not give ("Soup, chicken noodle", "apple pie",
+# "Muffins, blueberry"): a name holding one of these words says no colour.
+_DISHES = frozenset({"soup", "sauce", "dressing", "gravy", "stew", "curry", "casserole", "pie", "sandwich", "muffin"})
 
 
 def _stem(word: str) -> str:
@@ -117,7 +123,9 @@ def _stem(word: str) -> str:
     if word.endswith(("oes", "ches", "shes")) and len(word) > 4:
         return word[:-2]
     if word.endswith("s") and not word.endswith("ss") and len(word) > 3:
-        return word[:-1]
+        word = word[:-1]
+    if word.endswith("ie") and len(word) > 4:  # cookie and cookies alike (cookies -> cooky above)
+        return word[:-2] + "y"
     return word
 
 
@@ -136,24 +144,25 @@ def expected_colours(name: str | None) -> np.ndarray | None:
     know the name (module docstring)."""
     if not name:
         return None
-    words = _words(name)
-    if not words:
+    present = set(_words(name))
+    if present & _DISHES:
         return None
-    present = set(words)
-    best: tuple[tuple[int, bool, int], dict[str, RGB]] | None = None
-    for phrases, colours in _TABLE:
-        for phrase in phrases:
-            need = _words(phrase)
-            if not set(need) <= present:
-                continue
-            rank = (len(need), need[0] not in _COLOUR_FOODS or len(need) > 1, -min(words.index(w) for w in need))
-            if best is None or rank > best[0]:
-                best = (rank, colours)
-    if best is None:
+    matched = [
+        (set(need), k)
+        for k, (phrases, _) in enumerate(_TABLE)
+        for phrase in phrases
+        if set(need := _words(phrase)) <= present
+    ]
+    # a colour that also names a food is the colour when the name holds another food ("orange pepper")
+    matched = [(need, k) for need, k in matched if not need <= _COLOUR_FOODS] or matched
+    foods = {k for need, k in matched if not any(need < other for other, _ in matched)}
+    if not foods:
         return None
-    colours = best[1]
-    named = [rgb for key, rgb in colours.items() if key in present]
-    return _lab(np.array(named or list(colours.values())))
+    expected = []
+    for k in sorted(foods):
+        colours = _TABLE[k][1]
+        expected += [rgb for key, rgb in colours.items() if key in present] or list(colours.values())
+    return _lab(np.array(expected))
 
 
 def instance_colour(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray | None:

@@ -36,6 +36,27 @@ def test_names_as_participants_type_them_and_as_the_nutrient_table_writes_them()
         assert expected_colours(unknown) is None, unknown
 
 
+def test_a_name_holding_several_foods_expects_each_ones_colours():
+    # Word order does not say which food a name is: the table puts a category first ("Fish,
+    # salmon") and a participant the food last ("egg noodles"); each food's colours are expected.
+    salmon, fish = lab((235, 135, 95)), lab((235, 225, 205))
+    for name in ("Fish, salmon, Atlantic, farmed, cooked, dry heat", "salmon and cod"):
+        expected = expected_colours(name)
+        assert colour_distance(expected, salmon) < 3 and colour_distance(expected, fish) < 3, name
+    pasta, carrot, cake = lab((232, 200, 140)), lab((235, 120, 35)), lab((190, 140, 90))
+    assert colour_distance(expected_colours("egg noodles"), pasta) < 3
+    expected = expected_colours("carrot cake")
+    assert colour_distance(expected, cake) < 3 and colour_distance(expected, carrot) < 3
+    # a colour that names a food is a colour beside another food
+    assert colour_distance(expected_colours("orange chicken"), lab((240, 140, 30))) > 20
+    # plurals of foods ending in -ie
+    assert colour_distance(expected_colours("Cookies, chocolate chip"), lab((195, 145, 85))) < 3
+    assert colour_distance(expected_colours("brownies"), lab((80, 50, 35))) < 3
+    # a dish whose look the foods in its name do not give
+    for dish in ("Soup, chicken noodle, canned", "apple pie", "Muffins, blueberry", "pasta with tomato sauce"):
+        assert expected_colours(dish) is None, dish
+
+
 def test_an_instance_colour_is_its_inner_pixels_median():
     rgb = np.zeros((60, 60, 3), np.uint8)
     mask = np.zeros((60, 60), bool)
