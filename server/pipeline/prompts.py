@@ -380,22 +380,26 @@ def _by_colour(
     margin: float = COLOUR_MARGIN,
 ) -> list[tuple[NamedItem, int]]:
     """Named items paired with free instances by colour (server.pipeline.appearance): the pairs of
-    the assignment of least total colour distance whose distance is at most max_distance and
-    for which forbidding that one pair costs every other assignment at least `margin` more.
+    the assignment of least total colour distance whose distance is under max_distance and for
+    which forbidding that one pair costs every other assignment at least `margin` more (a
+    distance counts at most max_distance, what leaving the item unpaired costs).
     Items whose name says no colour take no part; two foods of one colour are never told apart."""
     wanted = [(it, c) for it in named if (c := expected_colours(it.name or it.label)) is not None]
     seen = [(k, c) for k, d in free if (c := instance_colour(rgb, d.mask)) is not None]
     if not wanted or not seen:
         return []
-    cost = np.array([[colour_distance(e, c) for _, c in seen] for _, e in wanted])
+    distance = np.array([[colour_distance(e, c) for _, c in seen] for _, e in wanted])
+    # A pair farther than max_distance is no pair: it costs what leaving the item unpaired costs,
+    # so how far two names of one colour are from some other instance cannot decide between them.
+    cost = np.minimum(distance, max_distance)
     rows, cols = linear_sum_assignment(cost)
     best = cost[rows, cols].sum()
     sure = []
     for i, j in zip(rows, cols):
-        if cost[i, j] > max_distance:
+        if distance[i, j] >= max_distance:
             continue
         without = cost.copy()
-        without[i, j] = 1e6
+        without[i, j] = max_distance  # the pair forbidden: item i is left unpaired at most
         r2, c2 = linear_sum_assignment(without)
         if without[r2, c2].sum() - best >= margin:
             sure.append((wanted[i][0], seen[j][0]))

@@ -176,6 +176,11 @@ def test_two_foods_of_one_colour_are_not_told_apart_by_it():
     named[0] = NamedItem(0, None, "peas", point=(210, 130))
     a = assign_named_items(named, items, None, img, known_labels={"rice"})
     assert [(x.item.index, x.detection_index) for x in a.assigned] == [(0, 1), (1, 0)]
+    # A green food between peas and broccoli beside a blue one neither name is near: the blue
+    # food is about 15 units nearer broccoli, which says nothing about which of them is green.
+    img[red], img[green] = (60, 60, 110), (90, 145, 55)
+    a = assign_named_items([NamedItem(0, None, "peas"), NamedItem(1, None, "broccoli")], items, None, img)
+    assert not a.assigned and len(a.unassigned) == 2
 
 
 def test_a_named_food_the_segmenter_missed_is_cut_where_its_colour_is_on_the_plate():
