@@ -33,8 +33,9 @@ participant's named items, in this order of evidence:
        rice is white, broccoli green) get the instance of that colour, when one pairing of
        names and instances is clearly better than any other (source "appearance"); two foods
        of one colour stay apart; a named food of a colour no instance shows, when the plates
-       and bowls found hold one region of that colour no instance covers, is cut there as if
-       tapped at its middle (source "appearance");
+       and bowls found hold one region of that colour no instance covers and no other named
+       food still unfound is of that colour, is cut there as if tapped at its middle (source
+       "appearance");
     4. when exactly one named item and one instance are left, they are paired by elimination
        (source "elimination", flagged so the pipeline can say so).
 Nothing is relabelled silently: every assignment says its source and probability, an item
@@ -448,23 +449,29 @@ def assign_named_items(
     missing: list[Unassigned] = []
     shape = items[0].mask.shape if items else (rgb.shape[:2] if rgb is not None else None)
 
-    def cut(item: NamedItem, source: str, point: Point | None = None) -> bool:
-        """A mask cut at the item's prompt (or at `point`, where its colour was found)."""
+    def prompt_cut(item: NamedItem, point: Point | None = None) -> np.ndarray | None:
+        """A mask cut at the item's prompt (or at `point`, where its colour was found), or None."""
         if rgb is None:
-            return False
+            return None
         at = item.point if point is None else point
         m = mask_from_prompt(rgb, point=at, box=item.box, probabilities=probabilities)
         if m is None:
-            return False
+            return None
         # masks stay exclusive: a cut never takes the pixels of a food the segmenter found, nor
         # of an earlier cut
         for d in list(items) + [a.detection for a in result.values() if a.detection_index is None]:
             m = m & ~d.mask
-        if m.sum() < 50:
-            return False
+        return m if m.sum() >= 50 else None
+
+    def assign_cut(item: NamedItem, m: np.ndarray, source: str) -> None:
         det = Detection(label=item.label or GENERIC_FOOD, score=float("nan"), box=mask_box(m), mask=m)
         result[item.index] = Assigned(item, det, None, source, float("nan"))
-        return True
+
+    def cut(item: NamedItem, source: str) -> bool:
+        m = prompt_cut(item)
+        if m is not None:
+            assign_cut(item, m, source)
+        return m is not None
 
     # 1-2: prompts; an instance holding several items' taps is split between them first
     items = list(items)
@@ -538,20 +545,28 @@ def assign_named_items(
             result[i.index] = Assigned(i, items[k], k, "appearance", float("nan"))
         # 3d: a food the segmenter missed, cut where its colour is on the dishes (and only there)
         if len(references):
-            for it in named:
-                if it.index in result or it.point is not None or it.box is not None:
-                    continue
-                expected = expected_colours(it.name or it.label)
-                if expected is None:
-                    continue
-                within = np.zeros(rgb.shape[:2], bool)
-                for r in references:
-                    within |= r
+            dishes = np.logical_or.reduce([np.asarray(r, bool) for r in references])
+            looking = [
+                (it, e)
+                for it in named
+                if it.index not in result and it.point is None and it.box is None
+                if (e := expected_colours(it.name or it.label)) is not None
+            ]
+            for it, expected in looking:
+                within = dishes.copy()
                 for d in list(items) + [a.detection for a in result.values() if a.detection_index is None]:
                     within &= ~d.mask
                 at = colour_region(rgb, expected, within, max_distance=REGION_MAX_DISTANCE, min_area_px=200)
-                if at is not None:
-                    cut(it, "appearance", at)
+                m = None if at is None else prompt_cut(it, at)
+                if m is None:
+                    continue
+                # as in 3c, the cut must be clearly this name's colour: two named foods of one
+                # colour, both missed, are not told apart by which was named first
+                seen = instance_colour(rgb, m)
+                own = colour_distance(expected, seen)
+                others = [e for o, e in looking if o is not it and o.index not in result]
+                if own < COLOUR_MAX_DISTANCE and all(colour_distance(e, seen) >= own + COLOUR_MARGIN for e in others):
+                    assign_cut(it, m, "appearance")
     # 4: elimination
     rest = [it for it in named if it.index not in result and it.point is None and it.box is None]
     free = [k for k in range(len(items)) if k not in taken]

@@ -198,6 +198,12 @@ def test_a_named_food_the_segmenter_missed_is_cut_where_its_colour_is_on_the_pla
     assert [x.item.index for x in a.assigned] == [0] and len(a.unassigned) == 1
     a = assign_named_items([NamedItem(0, None, "rice")], [], None, img, known_labels=set(), references=[plate])
     assert not a.assigned and len(a.unassigned) == 1
+    # Two missed foods named of one colour and one region of it: which is it? Neither is cut,
+    # whichever is named first; the dishes' masks may come in any dtype.
+    for greens in (["lettuce", "peas"], ["peas", "lettuce"]):
+        two = [named[0]] + [NamedItem(i + 1, None, n) for i, n in enumerate(greens)]
+        a = assign_named_items(two, items, None, img, references=(plate.astype(np.uint8),))
+        assert [x.item.index for x in a.assigned] == [0] and len(a.unassigned) == 2
     # Two regions of the colour: which one is the food? None is cut.
     two_green = img.copy()
     two_green[disc(240, 320, 120, 110, 30)] = img[green].mean(axis=0).astype(np.uint8)
