@@ -219,6 +219,9 @@ def colour_region(
     if areas[0] > max_share * len(ys):
         return None
     best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    inside = cv2.distanceTransform((labels == best).astype(np.uint8), cv2.DIST_L2, 3)
+    # padded: OpenCV counts beyond the image as inside, which puts a region on the crop's edge
+    # (a plate running off the frame) deepest at that edge
+    region = np.pad((labels == best).astype(np.uint8), 1)
+    inside = cv2.distanceTransform(region, cv2.DIST_L2, 3)[1:-1, 1:-1]
     y, x = np.unravel_index(int(np.argmax(inside)), inside.shape)
     return float(x0 + x), float(y0 + y)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from server.pipeline.appearance import colour_distance, expected_colours, instance_colour
+from server.pipeline.appearance import colour_distance, colour_region, expected_colours, instance_colour
 
 
 def lab(rgb):
@@ -75,3 +75,18 @@ def test_distance_is_to_the_nearest_expected_colour_with_lightness_counted_half(
     expected = np.array([[50.0, 0.0, 0.0], [80.0, 20.0, 0.0]])
     assert colour_distance(expected, np.array([60.0, 0.0, 0.0])) == 5.0
     assert colour_distance(expected, np.array([80.0, 23.0, 4.0])) == 5.0
+
+
+def test_the_one_region_of_a_colour_is_found_at_its_middle():
+    rgb = np.full((60, 80, 3), 230, np.uint8)
+    rgb[20:60, 0:30] = (110, 170, 70)  # on the image's edge, as where a plate runs off the frame
+    within, peas = np.ones((60, 80), bool), expected_colours("peas")
+    x, y = colour_region(rgb, peas, within, max_distance=25, min_area_px=200)
+    # the deepest pixel of the 30 x 40 block is 15 px from its edges (within a pixel)
+    assert 13.5 <= x <= 15.5 and 33.5 <= y <= 45.5
+    assert colour_region(rgb, peas, within, max_distance=25, min_area_px=2000) is None  # too small
+    # over a fifth of the dish has the colour: the dish's own
+    assert colour_region(rgb, peas, within, max_distance=25, min_area_px=200, max_share=0.2) is None
+    rgb[0:20, 50:80] = (110, 170, 70)  # a second region, over half the first's size: which is the food?
+    assert colour_region(rgb, peas, within, max_distance=25, min_area_px=200) is None
+    assert colour_region(rgb, peas, np.zeros((60, 80), bool), max_distance=25, min_area_px=1) is None
