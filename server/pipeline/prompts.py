@@ -384,12 +384,16 @@ def _by_colour(
     the assignment of least total colour distance whose distance is under max_distance and for
     which forbidding that one pair costs every other assignment at least `margin` more (a
     distance counts at most max_distance, what leaving the item unpaired costs).
-    Items whose name says no colour take no part; two foods of one colour are never told apart."""
-    wanted = [(it, c) for it in named if (c := expected_colours(it.name or it.label)) is not None]
+    An item whose name says no colour could be any of the instances: it is counted as at no
+    distance from each (and never paired), so a coloured name only gets an instance when the
+    colourless items can do without it. Two foods of one colour are never told apart."""
+    expected = [(it, expected_colours(it.name or it.label)) for it in named]
+    wanted = [(it, c) for it, c in expected if c is not None]
     seen = [(k, c) for k, d in free if (c := instance_colour(rgb, d.mask)) is not None]
     if not wanted or not seen:
         return []
-    distance = np.array([[colour_distance(e, c) for _, c in seen] for _, e in wanted])
+    n_any = len(expected) - len(wanted)
+    distance = np.array([[colour_distance(e, c) for _, c in seen] for _, e in wanted] + [[0.0] * len(seen)] * n_any)
     # A pair farther than max_distance is no pair: it costs what leaving the item unpaired costs,
     # so how far two names of one colour are from some other instance cannot decide between them.
     cost = np.minimum(distance, max_distance)
@@ -397,7 +401,7 @@ def _by_colour(
     best = cost[rows, cols].sum()
     sure = []
     for i, j in zip(rows, cols):
-        if distance[i, j] >= max_distance:
+        if i >= len(wanted) or distance[i, j] >= max_distance:
             continue
         without = cost.copy()
         without[i, j] = max_distance  # the pair forbidden: item i is left unpaired at most

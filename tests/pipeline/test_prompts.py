@@ -209,3 +209,18 @@ def test_a_named_food_the_segmenter_missed_is_cut_where_its_colour_is_on_the_pla
     two_green[disc(240, 320, 120, 110, 30)] = img[green].mean(axis=0).astype(np.uint8)
     a = assign_named_items(named[1:], [], None, two_green, known_labels=set(), references=[plate])
     assert not a.assigned
+
+
+def test_a_name_that_says_no_colour_could_be_any_instance():
+    img, red, green = scene(np.random.default_rng(7))
+    one = [det(GENERIC_FOOD, 0.8, red)]
+    # tomato and tempeh, one red instance: it may well be the tempeh, so neither is given it
+    named = [NamedItem(0, None, "tomato"), NamedItem(1, None, "tempeh")]
+    a = assign_named_items(named, one, None, img, known_labels={"rice"})
+    assert not a.assigned and len(a.unassigned) == 2
+    # with a second, green instance the tempeh can take that one: the red is the tomato's, and
+    # the tempeh gets the green one left by elimination (flagged)
+    both = one + [det(GENERIC_FOOD, 0.7, green)]
+    a = assign_named_items(named, both, None, img, known_labels={"rice"})
+    got = [(x.item.index, x.detection_index, x.source) for x in a.assigned]
+    assert got == [(0, 0, "appearance"), (1, 1, "elimination")] and a.warnings
