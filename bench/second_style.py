@@ -15,7 +15,10 @@ camera of another field of view (the style's docstring). Printed, class-agnostic
   it), named by a real food of the item's colour (COLOUR_NAMES: what a participant would call a
   food that looks so; the style's teal has no such food and keeps a name that says no colour),
   and with a tap on each (its mask's innermost point): recall after
-  server.pipeline.prompts.assign_named_items, and the volume MAPE of the named items, beside
+  server.pipeline.prompts.assign_named_items, given the segmenter's reserve of foods scored
+  below its threshold as the server asks for it when more items are named than found (a named
+  item is found when its mask matches its own food, or one of the same name, at IoU >= 0.5);
+  the named items whose mask matches another food; the volume MAPE of the items found, beside
   the true masks' MAPE on the same items. The colour-named run checks the pairing by colour
   (server.pipeline.appearance) under this style's light, shading and segmentation; whether the
   table's colours are those of real foods only real photos can tell.
@@ -82,7 +85,7 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
     from client_sim.heldout_style import heldout_capture
     from core.food_classes import GENERIC_FOOD
     from models.evaluate import mask_iou_matrix, score_image, summarise
-    from server.pipeline.inputs import Reference
+    from server.pipeline.inputs import ItemHint, Reference
     from server.pipeline.prompts import NamedItem, assign_named_items
     from server.pipeline.segment import OnnxSegmenter
     from server.settings import Settings
@@ -139,6 +142,9 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
                 err["seg"].append(e_seg)
             if np.isfinite(e_true):
                 err["seg_miss100"].append(e_seg if np.isfinite(e_seg) else 1.0)
+        # Named items ask the segmenter for a reserve when it found fewer foods than were named
+        # (ScoredSegmentation.reserve); the same segmentation otherwise.
+        reserve = seg.segment_scored(inputs.rgb, tuple(ItemHint() for _ in gt)).reserve
         for mode in modes:
             named = [
                 NamedItem(
@@ -156,18 +162,24 @@ def run(model: Path, n: int, seed: int, threads: int) -> None:
                 inputs.rgb,
                 known_labels=known,
                 references=[d.mask for d in out.references],
+                reserve=reserve,
             )
             masks = {x.item.index: x.detection.mask for x in a.assigned}
             order = sorted(masks)
             ml = volumes(inputs, [masks[k] for k in order], [None] * len(order), [d.mask for d in out.references])
+            names = {x.item.index: x.item.name for x in a.assigned}
             for j, k in enumerate(order):
                 ious = [(masks[k] & g).sum() / max((masks[k] | g).sum(), 1) for g in gt]
-                if ious[k] >= 0.5:
-                    named_hits[mode] += 1
-                elif max(ious) >= 0.5:
-                    wrong[mode] += 1  # another item's food, named as this one
-                e = abs(ml[j] - truth_ml[k]) / truth_ml[k]
-                e_true = abs(true_ml[k] - truth_ml[k]) / truth_ml[k]
+                # found: the item's own food, or one of the same name (two "rice" are one answer)
+                same = [g for g in range(len(gt)) if named[g].name == names[k] and ious[g] >= 0.5]
+                if not same:
+                    if max(ious) >= 0.5:
+                        wrong[mode] += 1  # another food, named as this one
+                    continue
+                g = k if k in same else same[0]
+                named_hits[mode] += 1
+                e = abs(ml[j] - truth_ml[g]) / truth_ml[g]
+                e_true = abs(true_ml[g] - truth_ml[g]) / truth_ml[g]
                 if np.isfinite(e):
                     err[mode].append(e)
                     if np.isfinite(e_true):

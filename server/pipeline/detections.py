@@ -40,10 +40,14 @@ class ScoredSegmentation:
         class probabilities when it writes `class_scores`, else the scores of the classes its
         duplicate detections of the same object gave (the best at least). Named-item
         assignment (server.pipeline.prompts) reads them.
+    reserve : foods the model scored below its threshold, asked for when the participant named
+        more foods than it found (masks exclusive of the items'); not foods found: only a named
+        item's evidence (its colour) may claim one
     """
 
     segmentation: Segmentation
     item_class_scores: tuple[dict[str, float], ...]
+    reserve: tuple[Detection, ...] = ()
 
 
 @dataclass

@@ -210,9 +210,10 @@ def _name(hint: ItemHint, describe: DescribeFood | None) -> str:
 
 def _named(inputs: CaptureInputs, segmenter: Segmenter, describe: DescribeFood | None = None) -> FoundItems:
     """The segmenter's instances assigned to the participant's named items (prompts.py)."""
+    reserve = ()
     if hasattr(segmenter, "segment_scored"):
         scored = segmenter.segment_scored(inputs.rgb, inputs.items)
-        seg, class_scores = scored.segmentation, scored.item_class_scores
+        seg, class_scores, reserve = scored.segmentation, scored.item_class_scores, scored.reserve
     else:  # any segmenter with the plain contract: each instance's own label at its score
         seg, class_scores = segmenter.segment(inputs.rgb, inputs.items), None
     known = frozenset(getattr(segmenter, "labels", ())) - NOT_FOOD
@@ -227,7 +228,13 @@ def _named(inputs: CaptureInputs, segmenter: Segmenter, describe: DescribeFood |
         for i, h in enumerate(inputs.items)
     ]
     found = assign_named_items(
-        named, seg.items, class_scores, inputs.rgb, known_labels=known, references=[d.mask for d in seg.references]
+        named,
+        seg.items,
+        class_scores,
+        inputs.rgb,
+        known_labels=known,
+        references=[d.mask for d in seg.references],
+        reserve=reserve,
     )
     shape = inputs.rgb.shape[:2]
     by_index = {a.item.index: a for a in found.assigned}

@@ -31,7 +31,8 @@ participant's named items, in this order of evidence:
        unnamed foods cannot be told apart without a tap;
     3c. the items still without an instance whose names say a colour (server.pipeline.appearance:
        rice is white, broccoli green) get the instance of that colour, when one pairing of
-       names and instances is clearly better than any other (source "appearance"); two foods
+       names and instances is clearly better than any other (source "appearance"), among the
+       instances found and the foods the model scored below its threshold; two foods
        of one colour stay apart; a named food of a colour no instance shows, when the plates
        and bowls found hold one region of that colour no instance covers and no other named
        food still unfound is of that colour, is cut there as if tapped at its middle (source
@@ -386,7 +387,8 @@ def _by_colour(
     distance counts at most max_distance, what leaving the item unpaired costs).
     An item whose name says no colour could be any of the instances: it is counted as at no
     distance from each (and never paired), so a coloured name only gets an instance when the
-    colourless items can do without it. Two foods of one colour are never told apart."""
+    colourless items can do without it. Two foods of one colour are never told apart; two
+    items of the same food share its instances out between them."""
     expected = [(it, expected_colours(it.name or it.label)) for it in named]
     wanted = [(it, c) for it, c in expected if c is not None]
     seen = [(k, c) for k, d in free if (c := instance_colour(rgb, d.mask)) is not None]
@@ -400,15 +402,23 @@ def _by_colour(
     rows, cols = linear_sum_assignment(cost)
     best = cost[rows, cols].sum()
     sure = []
+    food = [_same_food(it) for it, _ in wanted]
     for i, j in zip(rows, cols):
         if i >= len(wanted) or distance[i, j] >= max_distance:
             continue
+        # The pair forbidden (item i is left unpaired at most), and so is giving instance j to
+        # another item of the same food: which of two "rice" items takes which rice is the same answer.
         without = cost.copy()
-        without[i, j] = max_distance  # the pair forbidden: item i is left unpaired at most
+        without[[r for r in range(len(wanted)) if food[r] == food[i]], j] = max_distance
         r2, c2 = linear_sum_assignment(without)
         if without[r2, c2].sum() - best >= margin:
             sure.append((wanted[i][0], seen[j][0]))
     return sure
+
+
+def _same_food(item: NamedItem) -> tuple[str, str]:
+    """What makes two named items the same food (their words, case and spaces aside)."""
+    return ((item.label or "").strip().lower(), " ".join((item.name or "").lower().split()))
 
 
 def _recapture(item: NamedItem, why: str) -> str:
@@ -429,6 +439,7 @@ def assign_named_items(
     min_probability: float = 0.1,
     probabilities: np.ndarray | None = None,
     references: Sequence[np.ndarray] = (),
+    reserve: Sequence[Detection] = (),
 ) -> Assignment:
     """Match the segmenter's food items to the participant's named items (module docstring).
 
@@ -443,6 +454,8 @@ def assign_named_items(
     references : (H, W) bool masks of the plates and bowls found; their rim bands are known
         not to be food when a tapped item is re-cut, and a named food the segmenter missed is
         looked for on them by its colour
+    reserve : foods the segmenter scored below its threshold (ScoredSegmentation.reserve),
+        masks exclusive of `items`; a named item may claim one by its colour (step 3c) only
     """
     if class_scores is None:
         class_scores = [{d.label: d.score} for d in items]
@@ -538,15 +551,27 @@ def assign_named_items(
         p = float(class_scores[k].get(GENERIC_FOOD, items[k].score))
         taken.add(k)
         result[unnamed_items[0].index] = Assigned(unnamed_items[0], items[k], k, "class", p)
-    # 3c: the rest by their colours, where one pairing is clearly the best
+    # 3c: the rest by their colours, where one pairing is clearly the best; the foods the model
+    # scored below its threshold (the reserve) may be claimed so, and only so
     if rgb is not None:
+        spare = [(len(items) + r, d) for r, d in enumerate(reserve)]
         for i, k in _by_colour(
             [it for it in named if it.index not in result and it.point is None and it.box is None],
-            [(k, items[k]) for k in range(len(items)) if k not in taken],
+            [(k, items[k]) for k in range(len(items)) if k not in taken] + spare,
             rgb,
         ):
-            taken.add(k)
-            result[i.index] = Assigned(i, items[k], k, "appearance", float("nan"))
+            if k < len(items):
+                taken.add(k)
+                result[i.index] = Assigned(i, items[k], k, "appearance", float("nan"))
+                continue
+            d = reserve[k - len(items)]
+            m = d.mask.copy()
+            for a in result.values():
+                if a.detection_index is None:
+                    m &= ~a.detection.mask
+            if m.sum() >= 50:
+                det = Detection(label=i.label or GENERIC_FOOD, score=d.score, box=mask_box(m), mask=m)
+                result[i.index] = Assigned(i, det, None, "appearance", float("nan"))
         # 3d: a food the segmenter missed, cut where its colour is on the dishes (and only there)
         if len(references):
             dishes = np.logical_or.reduce([np.asarray(r, bool) for r in references])

@@ -287,8 +287,13 @@ class OnnxSegmenter:
         return self._postprocess(self._run(rgb), rgb, hints)
 
     def segment_scored(self, rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()) -> ScoredSegmentation:
-        """`segment`, plus each food item's class scores (see ScoredSegmentation)."""
-        return self.segment_started(rgb, hints).result()
+        """`segment`, plus each food item's class scores (see ScoredSegmentation) and, when the
+        hints name more items than it finds foods, as many of the best foods it scored below
+        its threshold (score >= alternative_threshold, re-cut like the others) as a reserve."""
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise InvalidInput(f"segmenter input must be an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+        return self._postprocess_started(self._run(rgb), rgb, hints, reserve_for=len(hints)).result()
 
     def segment_started(self, rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()) -> PendingSegmentation:
         """`segment_scored`, returned once the plates and bowls and the region the food can
@@ -311,13 +316,21 @@ class OnnxSegmenter:
         return self._postprocess_started(raw, rgb, hints).result()
 
     def _postprocess_started(
-        self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()
+        self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = (), reserve_for: int = 0
     ) -> PendingSegmentation:
+        """reserve_for : the number of items named; the reserve makes up the foods found to it."""
         # the dish rims depend on the image only: found on a pool thread meanwhile
         rims = pool().submit(find_ellipses, rgb) if self.rim_ellipses else None
         candidates = self._candidates(*raw, size=rgb.shape[:2])
         hint_labels = {hint.label for hint in hints if hint.label}
         groups = self._group(candidates)
+        n_food = sum(1 for g in groups if g[0].label not in self.reference_classes)
+        spare = self._spare(candidates, groups, reserve_for - n_food)
+        spare_cuts = {
+            k: pool().submit(refine_edges, rgb, c.prob, self.refine_iterations)
+            for k, c in enumerate(spare)
+            if self.refine_iterations
+        }
         chosen = [self._resolve(group, hint_labels) for group in groups]
         cuts = self._start_refine(rgb, groups, chosen)
         food = [k for k, d in enumerate(chosen) if d.label not in self.reference_classes]
@@ -344,11 +357,13 @@ class OnnxSegmenter:
             kept, items = exclusive_masks_indexed([(d, g[0].prob) for d, g in pairs], self.min_area_px)
             scores = tuple(_group_scores(pairs[k][1]) for k in kept)
             return ScoredSegmentation(
-                Segmentation(items=tuple(items), references=refs, model_version=self.model_version), scores
+                Segmentation(items=tuple(items), references=refs, model_version=self.model_version),
+                scores,
+                self._reserve(spare, spare_cuts, items),
             )
 
         def cancel() -> None:
-            for cut in cuts.values():
+            for cut in [*cuts.values(), *spare_cuts.values()]:
                 cut.cancel()
 
         return PendingSegmentation(references=refs, reach=reach, finish=finish, cancel=cancel)
@@ -447,6 +462,45 @@ class OnnxSegmenter:
                 if cand.score >= self.score_threshold:
                     groups.append([cand])
         return groups
+
+    def _spare(self, candidates: list[_Candidate], groups: list[list[_Candidate]], n: int) -> list[_Candidate]:
+        """Up to n food candidates below score_threshold, best first, that duplicate neither a
+        kept group nor each other (the reserve's candidates)."""
+        out: list[_Candidate] = []
+        if n <= 0:
+            return out
+        leads = [g[0] for g in groups]
+        for cand in candidates:
+            if len(out) == n:
+                break
+            if cand.score >= self.score_threshold or cand.label in self.reference_classes:
+                continue
+            if any(c is cand for g in groups for c in g):
+                continue  # an alternative class of a kept object
+            overlap = [int(np.count_nonzero(o.mask & cand.mask)) for o in leads + out]
+            if all(i / (o.area + cand.area - i) < self.duplicate_iou for o, i in zip(leads + out, overlap)):
+                out.append(cand)
+        return out
+
+    def _reserve(self, spare: list[_Candidate], cuts: dict, items: Sequence[Detection]) -> tuple[Detection, ...]:
+        """The spare candidates as detections: re-cut (when the cut kept a plausible area), off
+        every food item's pixels, and at least min_area_px large."""
+        if not spare:
+            return ()
+        taken = np.zeros(spare[0].mask.shape, bool)
+        for d in items:
+            taken |= d.mask
+        out = []
+        for k, c in enumerate(spare):
+            mask = c.mask
+            refined = cuts[k].result() if k in cuts else None
+            if refined is not None and 0.5 * c.area <= np.count_nonzero(refined) <= 1.5 * c.area:
+                mask = refined
+            mask = mask & ~taken
+            if np.count_nonzero(mask) >= max(self.min_area_px, 1):
+                taken |= mask
+                out.append(Detection(label=c.label, score=c.score, box=mask_box(mask), mask=mask))
+        return tuple(out)
 
     def _start_refine(self, rgb: np.ndarray, groups: list[list[_Candidate]], chosen: list[Detection]) -> dict:
         """Step 5 begun: each food mask's re-cut along the image's colours, submitted to the pool

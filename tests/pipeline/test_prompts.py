@@ -224,3 +224,33 @@ def test_a_name_that_says_no_colour_could_be_any_instance():
     a = assign_named_items(named, both, None, img, known_labels={"rice"})
     got = [(x.item.index, x.detection_index, x.source) for x in a.assigned]
     assert got == [(0, 0, "appearance"), (1, 1, "elimination")] and a.warnings
+
+
+def test_a_food_scored_below_the_threshold_is_claimed_by_its_colour_only():
+    img, red, green = scene(np.random.default_rng(8))
+    found, reserve = [det(GENERIC_FOOD, 0.8, red)], [det(GENERIC_FOOD, 0.2, green)]
+    named = [NamedItem(0, None, "tomato"), NamedItem(1, None, "peas")]
+    a = assign_named_items(named, found, None, img, known_labels={"rice"}, reserve=reserve)
+    got = {x.item.index: x for x in a.assigned}
+    assert got[0].detection_index == 0 and got[1].detection_index is None and got[1].source == "appearance"
+    assert np.array_equal(got[1].detection.mask, green) and a.unclaimed == ()  # the reserve is never unclaimed
+    # A name that says no colour does not take the reserve, not even by elimination.
+    a = assign_named_items(
+        [named[0], NamedItem(1, None, "tempeh")], found, None, img, known_labels={"rice"}, reserve=reserve
+    )
+    assert [x.item.index for x in a.assigned] == [0] and len(a.unassigned) == 1
+
+
+def test_two_items_of_one_food_share_its_instances():
+    img, red, green = scene(np.random.default_rng(9))
+    other = disc(240, 320, 140, 170, 15)
+    img[other] = img[red].mean(axis=0).astype(np.uint8)  # a second red food
+    items = [det(GENERIC_FOOD, 0.8, red), det(GENERIC_FOOD, 0.7, green), det(GENERIC_FOOD, 0.6, other)]
+    named = [NamedItem(0, None, "cherry tomatoes"), NamedItem(1, None, "peas"), NamedItem(2, None, "Cherry  Tomatoes")]
+    a = assign_named_items(named, items, None, img, known_labels={"rice"})
+    got = {x.item.index: x.detection_index for x in a.assigned}
+    assert got[1] == 1 and {got[0], got[2]} == {0, 2} and not a.unassigned
+    # two different foods of one colour are still not told apart
+    named[2] = NamedItem(2, None, "strawberries")
+    a = assign_named_items(named, items, None, img, known_labels={"rice"})
+    assert [x.item.index for x in a.assigned if x.source == "appearance"] == [1]

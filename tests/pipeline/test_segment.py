@@ -516,3 +516,32 @@ def test_the_reach_holds_a_mask_kept_unrefined_below_the_seed_floor(tmp_path, mo
     (item,) = pending.result().segmentation.items
     assert (item.mask & (soft < segment.SEED_FLOOR)).any()  # the case: wider than the floor
     assert not (item.mask & ~pending.reach).any()
+
+
+def test_named_items_beyond_the_foods_found_get_a_reserve_of_lower_scored_ones(tmp_path):
+    plate = disc(80, 60, 55) > 0.5
+    rgb = np.full((H, W, 3), 90, np.uint8)
+    rgb[plate] = (235, 235, 230)
+    foods = [disc(50, 60, 14), disc(110, 60, 14), disc(80, 30, 10), disc(80, 90, 10)]
+    for f, c in zip(foods, [(60, 150, 60), (200, 50, 40), (240, 200, 60), (60, 60, 110)]):
+        rgb[f > 0.5] = c
+    dets = [
+        (cls("rice"), 0.9, foods[0]),
+        (cls("rice"), 0.3, foods[1]),  # below the threshold
+        (cls("rice"), 0.28, foods[1] * 0.9),  # its duplicate: not a second reserve
+        (cls("rice"), 0.2, foods[2]),
+        (cls("rice"), 0.05, foods[3]),  # below the alternative threshold: never
+        (cls("plate"), 0.8, plate.astype(np.float32)),
+    ]
+    seg = OnnxSegmenter(constant_model(tmp_path / "r.onnx", dets), score_threshold=0.5, min_area_px=0)
+    assert seg.segment_scored(rgb).reserve == ()  # nothing named: no reserve
+    assert seg.segment_scored(rgb, (ItemHint(label="peas"),)).reserve == ()  # as many named as found
+    four = tuple(ItemHint(label=n) for n in ("peas", "tomato", "corn", "blueberries"))
+    out = seg.segment_scored(rgb, four)
+    assert len(out.segmentation.items) == 1
+    assert [round(d.score, 2) for d in out.reserve] == [0.3, 0.2]  # best first, one per object
+    for d, f in zip(out.reserve, foods[1:3]):
+        assert (d.mask & (f > 0.5)).sum() >= 0.8 * (f > 0.5).sum() and not (
+            d.mask & out.segmentation.items[0].mask
+        ).any()
+    assert len(seg.segment_scored(rgb, four[:2]).reserve) == 1  # only as many as are missing
