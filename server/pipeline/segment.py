@@ -290,19 +290,19 @@ class OnnxSegmenter:
         """`segment`, plus each food item's class scores (see ScoredSegmentation) and, when the
         hints name more items than it finds foods, as many of the best foods it scored below
         its threshold (score >= alternative_threshold, re-cut like the others) as a reserve."""
-        rgb = np.asarray(rgb)
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise InvalidInput(f"segmenter input must be an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
-        return self._postprocess_started(self._run(rgb), rgb, hints, reserve_for=len(hints)).result()
+        return self.segment_started(rgb, hints, reserve_for=len(hints)).result()
 
-    def segment_started(self, rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()) -> PendingSegmentation:
+    def segment_started(
+        self, rgb: np.ndarray, hints: tuple[ItemHint, ...] = (), *, reserve_for: int = 0
+    ) -> PendingSegmentation:
         """`segment_scored`, returned once the plates and bowls and the region the food can
         cover are known; the food masks' edge re-cuts go on on the pool's threads (OpenCV's
-        GrabCut releases the GIL) until `result()` is asked for."""
+        GrabCut releases the GIL) until `result()` is asked for. reserve_for : the number of
+        items named (0: no reserve)."""
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise InvalidInput(f"segmenter input must be an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
-        return self._postprocess_started(self._run(rgb), rgb, hints)
+        return self._postprocess_started(self._run(rgb), rgb, hints, reserve_for)
 
     def _postprocess(
         self, raw: tuple[np.ndarray, ...], rgb: np.ndarray, hints: tuple[ItemHint, ...] = ()
