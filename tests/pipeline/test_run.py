@@ -3,6 +3,8 @@ nutrients from the resolved row, stage timings, and the error without a segmente
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,7 @@ from core.foods import FoodRecord
 from core.metadata import CaptureMetadata
 from server.pipeline.decode import decode_capture
 from server.pipeline.detections import Detection, Segmentation
+from server.pipeline.masks import mask_box
 from server.pipeline.nutrition import nutrients_for
 from server.pipeline.run import run_pipeline
 from tests.server.synthetic import BOX_VOLUME_ML, make_box_capture
@@ -205,3 +208,41 @@ def test_food_in_a_bowl_the_capture_does_not_declare_is_warned_about():
     assert len(warned) == 1 and "POST /v1/bowls" in warned[0]
     plain = run_pipeline(inputs, segmenter=FixedSegmenter(cap.masks.astype(bool)))  # a plate: no such warning
     assert not [w for w in plain.quality.warnings if "bowl" in w]
+
+
+def test_table_foods_named_without_a_tap_reach_their_instances_by_colour():
+    cap, inputs = _inputs(False, items=[{"ndb_number": "11304"}, {"ndb_number": "11529"}])
+    box = cap.masks.astype(bool)
+    left, right = box.copy(), box.copy()
+    xs = np.nonzero(box.any(axis=0))[0]
+    middle = (xs.min() + xs.max()) // 2
+    left[:, middle:], right[:, :middle] = False, False
+    rgb = inputs.rgb.copy()
+    rgb[left], rgb[right] = (205, 45, 40), (95, 165, 70)
+    inputs = dataclasses.replace(inputs, rgb=rgb)
+
+    class TwoUnnamed:
+        model_version = "two-unnamed-1"
+        labels = ("__background__", "rice", "plate", "food")
+
+        def segment(self, rgb, hints):
+            plate = Detection("plate", 0.99, (0.0, 0.0, float(rgb.shape[1]), float(rgb.shape[0])), ~box)
+            foods = tuple(Detection("food", 0.8, mask_box(m), m) for m in (left, right))
+            return Segmentation(items=foods, references=(plate,), model_version=self.model_version)
+
+    peas = dataclasses.replace(BROWNIE, ndb_number="11304", description="Peas, green, raw")
+    tomato = dataclasses.replace(BROWNIE, ndb_number="11529", description="Tomatoes, red, ripe, raw")
+
+    class Table:
+        def resolve(self, label, ndb_number, fdc_id):
+            return {"11304": peas, "11529": tomato}.get(ndb_number)
+
+        def version(self):
+            return "test-db 1"
+
+    out = run_pipeline(inputs, segmenter=TwoUnnamed(), foods=Table())
+    first, second = out.items
+    assert (first.food_description, second.food_description) == ("Peas, green, raw", "Tomatoes, red, ripe, raw")
+    labels = out.artefacts.item_labels
+    assert np.array_equal(labels == 1, right) and np.array_equal(labels == 2, left)  # each on its own colour
+    assert all(any("colour" in w for w in item.warnings) for item in out.items)
