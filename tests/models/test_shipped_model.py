@@ -76,8 +76,8 @@ def test_shipped_model_on_real_photos(segmenter):
         ROOT / "tests/data/skimage_coffee/instances.json", Path(skimage.__file__).parent / "data", labels, GENERIC_FOOD
     )
     m = evaluate(segmenter, n5k + coffee, labels)
-    # Class-agnostic, 5 foods and 5 dishes in 3 photos: v5 finds 4 of the foods (v3: 1), food
-    # pixel IoU 0.67 (v4.2: 0.48, v3: 0.23), and 3 of the dishes with the rim ellipses (v4.2: 4).
+    # Class-agnostic, 5 foods and 5 dishes in 3 photos: v5 finds 5 of the foods (v4.2: 4, v3: 1),
+    # food pixel IoU 0.74 (v4.2: 0.48, v3: 0.23), and 3 of the dishes with the rim ellipses (v4.2: 4).
     # Each item is 20 % of its figure, so the bounds allow one item less and fail v3.
     assert m["food"]["recall_50"] >= 0.6
     assert m["food"]["pixel_iou"] >= 0.4
