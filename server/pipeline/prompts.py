@@ -466,6 +466,11 @@ def assign_named_items(
     missing: list[Unassigned] = []
     shape = items[0].mask.shape if items else (rgb.shape[:2] if rgb is not None else None)
 
+    def claimed() -> list[np.ndarray]:
+        """The masks no later cut or claim may take: the foods the segmenter found and every
+        item's mask so far (a tapped item's re-cut may reach past its instance)."""
+        return [d.mask for d in items] + [a.detection.mask for a in result.values()]
+
     def prompt_cut(item: NamedItem, point: Point | None = None) -> np.ndarray | None:
         """A mask cut at the item's prompt (or at `point`, where its colour was found), or None."""
         if rgb is None:
@@ -475,9 +480,9 @@ def assign_named_items(
         if m is None:
             return None
         # masks stay exclusive: a cut never takes the pixels of a food the segmenter found, nor
-        # of an earlier cut
-        for d in list(items) + [a.detection for a in result.values() if a.detection_index is None]:
-            m = m & ~d.mask
+        # of an item assigned before
+        for taken_mask in claimed():
+            m = m & ~taken_mask
         return m if m.sum() >= 50 else None
 
     def assign_cut(item: NamedItem, m: np.ndarray, source: str) -> None:
@@ -566,9 +571,8 @@ def assign_named_items(
                 continue
             d = reserve[k - len(items)]
             m = d.mask.copy()
-            for a in result.values():
-                if a.detection_index is None:
-                    m &= ~a.detection.mask
+            for taken_mask in claimed():
+                m &= ~taken_mask
             if m.sum() >= 50:
                 det = Detection(label=i.label or GENERIC_FOOD, score=d.score, box=mask_box(m), mask=m)
                 result[i.index] = Assigned(i, det, None, "appearance", float("nan"))
@@ -583,8 +587,8 @@ def assign_named_items(
             ]
             for it, expected in looking:
                 within = dishes.copy()
-                for d in list(items) + [a.detection for a in result.values() if a.detection_index is None]:
-                    within &= ~d.mask
+                for taken_mask in claimed():
+                    within &= ~taken_mask
                 at = colour_region(rgb, expected, within, max_distance=REGION_MAX_DISTANCE, min_area_px=200)
                 m = None if at is None else prompt_cut(it, at)
                 if m is None:

@@ -254,3 +254,20 @@ def test_two_items_of_one_food_share_its_instances():
     named[2] = NamedItem(2, None, "strawberries")
     a = assign_named_items(named, items, None, img, known_labels={"rice"})
     assert [x.item.index for x in a.assigned if x.source == "appearance"] == [1]
+
+
+def test_a_claim_by_colour_never_takes_a_tapped_items_regrown_pixels():
+    img, red, green = scene(np.random.default_rng(10))
+    left = red & (np.arange(red.shape[1])[None, :] < 120)
+    found = [det(GENERIC_FOOD, 0.8, left), det(GENERIC_FOOD, 0.7, green)]
+    reserve = [det(GENERIC_FOOD, 0.2, red & ~left)]  # the tapped food's other half, scored low
+    named = [
+        NamedItem(0, None, "tomato", point=(105, 110)),
+        NamedItem(1, None, "peas"),
+        NamedItem(2, None, "strawberries"),
+    ]
+    a = assign_named_items(named, found, None, img, known_labels={"rice"}, reserve=reserve)
+    got = {x.item.index: x for x in a.assigned}
+    assert iou(got[0].detection.mask, red) > 0.9  # the tap's re-cut grew over the reserve's half
+    masks = [x.detection.mask for x in a.assigned]
+    assert not any((m & o).any() for i, m in enumerate(masks) for o in masks[i + 1 :])
