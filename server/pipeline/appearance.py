@@ -4,14 +4,17 @@ When a participant names several foods and taps none, the segmenter's instances 
 the names by colour (prompts.assign_named_items): rice is white, broccoli green, carrots orange.
 `expected_colours(name)` reads a food's typical colours from its name (free text such as
 "grilled chicken" or a nutrient-table description such as "Rice, white, long-grain, cooked"),
-`instance_colour(rgb, mask)` measures an instance's, and `colour_distance` compares them.
+`instance_colour(rgb, mask)` measures an instance's, `colour_distance` compares them, and
+`colour_region` finds where on the dishes the one region of a food's colour lies (for a named
+food the segmenter missed).
 
 The table holds the colours of foods as they are usually served (cooked where they are eaten
 cooked), in sRGB, from common knowledge. They are broad on purpose: lighting, white balance and
 cooking move a food's colour by more than the table could resolve, so the pairing only acts
-when one pairing is clearly better than every other (prompts.py decides that margin). A food
-whose look varies too much to say (soup, sauce, salad dressing) is not in the table, and a name
-the table does not know gives None: such an item is never paired by colour.
+when one pairing is clearly better than every other (prompts.py decides that margin). A name
+holding a dish whose look varies too much to say (soup, sauce, dressing, pie: `_DISHES`), even
+with foods the table knows ("Soup, chicken noodle"), gives None, and so does a name the table
+does not know: such an item is never paired by colour.
 """
 
 from __future__ import annotations

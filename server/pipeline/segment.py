@@ -25,7 +25,10 @@ Post-processing (pure numpy/OpenCV):
        mask_threshold >= min_area_px (tiny items are dropped);
     2. duplicates of one object (mask IoU >= duplicate_iou, any class) are grouped; a group
        is kept if its best score >= score_threshold, and its other members are the
-       alternative classes of that object;
+       alternative classes of that object. The food candidates below score_threshold that
+       duplicate no group are dropped, except that `segment_scored`, when the hints name more
+       items than foods are kept, offers the best of them (one per object, re-cut in step 5,
+       off the items' pixels) as a reserve that only a named item's colour may claim;
     3. hints: when the best class is not among the client's hint labels but an alternative
        is, the alternative wins (e.g. oatmeal vs mashed potatoes, soup vs tea); with class
        scores, a hinted food whose probability is >= alternative_threshold wins the same way
