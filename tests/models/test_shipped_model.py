@@ -38,7 +38,7 @@ def scenes():
 
 def test_shipped_file_is_small_and_self_describing(segmenter):
     assert MODEL.stat().st_size <= 20e6
-    # v4 is class-agnostic: the v3 labels plus the generic "food" (ids 0-14 unchanged)
+    # v4 and later are class-agnostic: the v3 labels plus the generic "food" (ids 0-14 unchanged)
     assert segmenter.labels == AGNOSTIC_LABELS
     assert json.loads((MODEL.parent / "labels.json").read_text()) == list(AGNOSTIC_LABELS)
     assert segmenter.model_version.startswith("foodseg-")
@@ -49,9 +49,9 @@ def test_shipped_file_is_small_and_self_describing(segmenter):
 def test_shipped_model_on_fixed_scenes(segmenter, scenes):
     metrics = evaluate(segmenter, scenes, AGNOSTIC_LABELS)["food"]
     assert metrics["n_instances"] >= 10
-    # Held-out (200 fresh scenes, seed 5), as served: v4 mean IoU 0.92, class accuracy 0.85
-    # (it says "food" when unsure), 0.03 false positives per image; v3 0.95 / 0.97
-    # (MODEL_CARD.md). These 10 scenes hold 14 instances: v4 measures IoU 0.92 and 13 of 14
+    # Held-out (200 fresh scenes, seed 5), as served: v5 mean IoU 0.94, class accuracy 0.95
+    # (it says "food" when unsure), 0.01 false positives per image; v4 0.92 / 0.85, v3 0.95 /
+    # 0.97 (MODEL_CARD.md). These 10 scenes hold 14 instances: v4 measured IoU 0.92 and 13 of 14
     # named right, v3 0.95 and 14 of 14. One missed item moves the mean IoU by ~0.07 and one
     # confusion the accuracy by ~0.07, so the bounds allow one of either (and two false
     # positives in all), and fail a broken, swapped or untrained file.
@@ -78,7 +78,8 @@ def test_shipped_model_on_real_photos(segmenter):
     m = evaluate(segmenter, n5k + coffee, labels)
     # Class-agnostic, 5 foods and 5 dishes in 3 photos: v5 finds 5 of the foods (v4.2: 4, v3: 1),
     # food pixel IoU 0.74 (v4.2: 0.48, v3: 0.23), and 3 of the dishes with the rim ellipses (v4.2: 4).
-    # Each item is 20 % of its figure, so the bounds allow one item less and fail v3.
+    # Each item is 20 % of its figure, so the food bounds allow one item less and fail v3; the
+    # dishes' bound is the real-photo bar (60 %), which v5 meets with none to spare.
     assert m["food"]["recall_50"] >= 0.6
     assert m["food"]["pixel_iou"] >= 0.4
     assert m["reference"]["recall_50"] >= 0.6
