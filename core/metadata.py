@@ -173,6 +173,10 @@ class ReferenceMeta(_Strict):
         return self
 
 
+# FoodData Central ids are a few million; the nutrient table keeps them in a 32-bit column.
+MAX_FDC_ID = 2**31 - 1
+
+
 class ItemMeta(_Strict):
     """One item the participant names: a segmenter class or any words (`label`), a food of the
     nutrient table (`ndb_number`, `fdc_id`), and where it is: a tap (`point`, rgb pixels) or a
@@ -180,7 +184,7 @@ class ItemMeta(_Strict):
 
     label: Text | None = Field(default=None, max_length=128)
     ndb_number: Text | None = Field(default=None, max_length=16)
-    fdc_id: int | None = Field(default=None, ge=0)
+    fdc_id: int | None = Field(default=None, ge=0, le=MAX_FDC_ID)
     point: tuple[float, float] | None = None
     box: tuple[float, float, float, float] | None = None
 

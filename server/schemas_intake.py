@@ -11,6 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
+from core.metadata import MAX_FDC_ID
 from server.meals import MEAL_ITEM_FIELDS, MEAL_ITEM_TYPES
 from server.schemas import CaptureOut
 
@@ -133,7 +134,7 @@ class CorrectionIn(BaseModel):
     kind: Literal["food", "volume", "mass", "not_food", "add_item", "revert"]
     item_id: str | None = Field(default=None, max_length=64)
     ndb_number: str | None = Field(default=None, max_length=16)
-    fdc_id: int | None = Field(default=None, gt=0)
+    fdc_id: int | None = Field(default=None, gt=0, le=MAX_FDC_ID)
     volume_ml: float | None = Field(default=None, ge=0, le=20000)
     volume_ml_sd: float | None = Field(default=None, ge=0, le=20000)
     volume_kind: Literal["envelope", "solid", "liquid"] | None = None

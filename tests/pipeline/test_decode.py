@@ -197,3 +197,12 @@ def test_a_principal_point_may_lie_outside_a_cropped_window_but_not_far_outside(
     for cx, cy in ((-641.0, 240.0), (320.0, 961.0)):
         with pytest.raises(ValueError, match="principal point"):
             IntrinsicsIn(fx=500.0, fy=500.0, cx=cx, cy=cy).check_camera(640, 480, "rgb")
+
+
+def test_an_fdc_id_beyond_the_nutrient_tables_column_is_refused():
+    from pydantic import ValidationError
+
+    base = {"device_id": "d", "rgb": {"width": MW, "height": MH, "intrinsics": CAMERA}}
+    assert CaptureMetadata.model_validate({**base, "items": [{"fdc_id": 2_710_000}]}).items[0].fdc_id == 2_710_000
+    with pytest.raises(ValidationError, match="less than or equal"):
+        CaptureMetadata.model_validate({**base, "items": [{"fdc_id": 2**63}]})
