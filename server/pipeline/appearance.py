@@ -136,6 +136,20 @@ def _words(text: str) -> list[str]:
     return [_stem(w) for w in _WORD.findall(text.lower())]
 
 
+# Each phrase's words, once: (words, index of its table row).
+_PHRASES = tuple((frozenset(_words(phrase)), k) for k, (phrases, _) in enumerate(_TABLE) for phrase in phrases)
+# Shading and exposure move a food's lightness most: it counts this much in a colour distance.
+_LIGHTNESS_WEIGHT = 0.5
+
+
+def _distances(expected: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """(..., K) distances of seen colours (..., 3) to each expected colour (K, 3), CIELAB with
+    lightness weighted by _LIGHTNESS_WEIGHT."""
+    d = np.asarray(seen, np.float64)[..., None, :] - np.asarray(expected, np.float64)
+    d[..., 0] *= _LIGHTNESS_WEIGHT
+    return np.sqrt((d * d).sum(axis=-1))
+
+
 def _lab(rgb: np.ndarray) -> np.ndarray:
     """(N, 3) sRGB 0..255 -> (N, 3) CIELAB (L 0..100)."""
     px = np.asarray(rgb, np.float32).reshape(-1, 1, 3) / 255.0
@@ -150,12 +164,7 @@ def expected_colours(name: str | None) -> np.ndarray | None:
     present = set(_words(name))
     if present & _DISHES:
         return None
-    matched = [
-        (set(need), k)
-        for k, (phrases, _) in enumerate(_TABLE)
-        for phrase in phrases
-        if set(need := _words(phrase)) <= present
-    ]
+    matched = [(need, k) for need, k in _PHRASES if need <= present]
     # a colour that also names a food is the colour when the name holds another food ("orange pepper")
     matched = [(need, k) for need, k in matched if not need <= _COLOUR_FOODS] or matched
     foods = {k for need, k in matched if not any(need < other for other, _ in matched)}
@@ -182,9 +191,7 @@ def instance_colour(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
 def colour_distance(expected: np.ndarray, seen: np.ndarray) -> float:
     """The smallest distance from a seen colour to any of a food's expected colours, CIELAB units
     with lightness counted half (shading and exposure move lightness most)."""
-    d = np.asarray(expected, np.float64) - np.asarray(seen, np.float64)
-    d[:, 0] *= 0.5
-    return float(np.sqrt((d * d).sum(axis=1)).min())
+    return float(_distances(expected, seen).min())
 
 
 def colour_region(
@@ -205,13 +212,11 @@ def colour_region(
     if len(ys) < min_area_px:
         return None
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    lab = _lab(rgb[y0:y1, x0:x1]).reshape(y1 - y0, x1 - x0, 3).astype(np.float64)
-    d2 = np.full(lab.shape[:2], np.inf)
-    for c in np.asarray(expected, np.float64):
-        diff = lab - c
-        diff[..., 0] *= 0.5
-        d2 = np.minimum(d2, (diff * diff).sum(axis=2))
-    near = ((d2 <= max_distance**2) & within[y0:y1, x0:x1]).astype(np.uint8)
+    lab = _lab(rgb[y0:y1, x0:x1]).reshape(y1 - y0, x1 - x0, 3)
+    distance = np.full(lab.shape[:2], np.inf)
+    for c in np.asarray(expected):  # one colour at a time: a (h, w, K, 3) difference is large
+        distance = np.minimum(distance, _distances(c[None], lab)[..., 0])
+    near = ((distance <= max_distance) & within[y0:y1, x0:x1]).astype(np.uint8)
     near = cv2.morphologyEx(near, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(near, connectivity=8)
     if n < 2:

@@ -479,15 +479,23 @@ def assign_named_items(
         m = mask_from_prompt(rgb, point=at, box=item.box, probabilities=probabilities)
         if m is None:
             return None
-        # masks stay exclusive: a cut never takes the pixels of a food the segmenter found, nor
-        # of an item assigned before
+        return unclaimed(m)
+
+    def unclaimed(m: np.ndarray) -> np.ndarray | None:
+        """A new mask without the pixels of a food the segmenter found or an item assigned
+        before (masks stay exclusive), or None when under 50 pixels are left."""
+        m = m.copy()
         for taken_mask in claimed():
-            m = m & ~taken_mask
+            m &= ~taken_mask
         return m if m.sum() >= 50 else None
 
-    def assign_cut(item: NamedItem, m: np.ndarray, source: str) -> None:
-        det = Detection(label=item.label or GENERIC_FOOD, score=float("nan"), box=mask_box(m), mask=m)
+    def assign_cut(item: NamedItem, m: np.ndarray, source: str, score: float = float("nan")) -> None:
+        det = Detection(label=item.label or GENERIC_FOOD, score=score, box=mask_box(m), mask=m)
         result[item.index] = Assigned(item, det, None, source, float("nan"))
+
+    def waiting() -> list[NamedItem]:
+        """The items with no mask yet and no tap or box (those were dealt with in steps 1-2)."""
+        return [it for it in named if it.index not in result and it.point is None and it.box is None]
 
     def cut(item: NamedItem, source: str) -> bool:
         m = prompt_cut(item)
@@ -534,7 +542,7 @@ def assign_named_items(
         _recut_tapped(rgb, named, items, result, taken, references)
 
     # 3a: items naming a food the model knows, by its probability (Hungarian over them all)
-    rest = [it for it in named if it.index not in result and it.point is None and it.box is None]
+    rest = waiting()
     known_items = [it for it in rest if it.label is not None and it.label in known_labels]
     free = [k for k in range(len(items)) if k not in taken]
     if known_items and free:
@@ -547,7 +555,7 @@ def assign_named_items(
     # 3b: a food the model cannot name goes to an instance it does not name either, but only
     # when that pairing is the only one: two such items and two such instances cannot be told
     # apart without a tap, and a guess would relabel one food as the other
-    rest = [it for it in named if it.index not in result and it.point is None and it.box is None]
+    rest = waiting()
     unnamed_items = [it for it in rest if it.label is None or it.label not in known_labels]
     free = [k for k in range(len(items)) if k not in taken]
     generic = [k for k in free if items[k].label == GENERIC_FOOD or items[k].label not in known_labels]
@@ -561,7 +569,7 @@ def assign_named_items(
     if rgb is not None:
         spare = [(len(items) + r, d) for r, d in enumerate(reserve)]
         for i, k in _by_colour(
-            [it for it in named if it.index not in result and it.point is None and it.box is None],
+            waiting(),
             [(k, items[k]) for k in range(len(items)) if k not in taken] + spare,
             rgb,
         ):
@@ -570,21 +578,13 @@ def assign_named_items(
                 result[i.index] = Assigned(i, items[k], k, "appearance", float("nan"))
                 continue
             d = reserve[k - len(items)]
-            m = d.mask.copy()
-            for taken_mask in claimed():
-                m &= ~taken_mask
-            if m.sum() >= 50:
-                det = Detection(label=i.label or GENERIC_FOOD, score=d.score, box=mask_box(m), mask=m)
-                result[i.index] = Assigned(i, det, None, "appearance", float("nan"))
+            m = unclaimed(d.mask)
+            if m is not None:
+                assign_cut(i, m, "appearance", d.score)
         # 3d: a food the segmenter missed, cut where its colour is on the dishes (and only there)
         if len(references):
             dishes = np.logical_or.reduce([np.asarray(r, bool) for r in references])
-            looking = [
-                (it, e)
-                for it in named
-                if it.index not in result and it.point is None and it.box is None
-                if (e := expected_colours(it.name or it.label)) is not None
-            ]
+            looking = [(it, e) for it in waiting() if (e := expected_colours(it.name or it.label)) is not None]
             for it, expected in looking:
                 within = dishes.copy()
                 for taken_mask in claimed():
@@ -601,7 +601,7 @@ def assign_named_items(
                 if own < COLOUR_MAX_DISTANCE and all(colour_distance(e, seen) >= own + COLOUR_MARGIN for e in others):
                     assign_cut(it, m, "appearance")
     # 4: elimination
-    rest = [it for it in named if it.index not in result and it.point is None and it.box is None]
+    rest = waiting()
     free = [k for k in range(len(items)) if k not in taken]
     warnings: list[str] = []
     if len(rest) == 1 and len(free) == 1:

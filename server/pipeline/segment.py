@@ -456,9 +456,7 @@ class OnnxSegmenter:
         groups: list[list[_Candidate]] = []
         for cand in candidates:
             for group in groups:
-                lead = group[0]
-                inter = int(np.count_nonzero(lead.mask & cand.mask))
-                if inter / (lead.area + cand.area - inter) >= self.duplicate_iou:
+                if _mask_iou(group[0], cand) >= self.duplicate_iou:
                     group.append(cand)
                     break
             else:
@@ -478,10 +476,8 @@ class OnnxSegmenter:
                 break
             if cand.score >= self.score_threshold or cand.label in self.reference_classes:
                 continue
-            if any(c is cand for g in groups for c in g):
-                continue  # an alternative class of a kept object
-            overlap = [int(np.count_nonzero(o.mask & cand.mask)) for o in leads + out]
-            if all(i / (o.area + cand.area - i) < self.duplicate_iou for o, i in zip(leads + out, overlap)):
+            # a kept object's alternative classes duplicate its lead, so they are left out too
+            if all(_mask_iou(o, cand) < self.duplicate_iou for o in leads + out):
                 out.append(cand)
         return out
 
@@ -495,11 +491,8 @@ class OnnxSegmenter:
             taken |= d.mask
         out = []
         for k, c in enumerate(spare):
-            mask = c.mask
             refined = cuts[k].result() if k in cuts else None
-            if refined is not None and 0.5 * c.area <= np.count_nonzero(refined) <= 1.5 * c.area:
-                mask = refined
-            mask = mask & ~taken
+            mask = (refined if _plausible_cut(refined, c.area) else c.mask) & ~taken
             if np.count_nonzero(mask) >= max(self.min_area_px, 1):
                 taken |= mask
                 out.append(Detection(label=c.label, score=c.score, box=mask_box(mask), mask=mask))
@@ -521,7 +514,7 @@ class OnnxSegmenter:
         out = list(chosen)
         for k, cut in cuts.items():
             refined, lead = cut.result(), groups[k][0]
-            if refined is not None and 0.5 * lead.area <= np.count_nonzero(refined) <= 1.5 * lead.area:
+            if _plausible_cut(refined, lead.area):
                 out[k] = dataclasses.replace(chosen[k], mask=refined, box=mask_box(refined))
         return out
 
@@ -553,6 +546,17 @@ class OnnxSegmenter:
 
 
 _LOGIT_CLIP = 1e-7  # float32 sigmoid reaches exactly 0 or 1 beyond about +-16.6
+
+
+def _mask_iou(a: _Candidate, b: _Candidate) -> float:
+    inter = int(np.count_nonzero(a.mask & b.mask))
+    return inter / (a.area + b.area - inter)
+
+
+def _plausible_cut(refined: np.ndarray | None, area: int) -> bool:
+    """Whether an edge re-cut is kept: it keeps between half and 1.5 times the model's area
+    (beyond that the cut failed)."""
+    return refined is not None and 0.5 * area <= np.count_nonzero(refined) <= 1.5 * area
 
 
 def upsample_probabilities(prob: np.ndarray, size: tuple[int, int], floor: float = 0.0) -> np.ndarray:
